@@ -1,0 +1,5 @@
+import sys
+
+from vio.cli import main
+
+sys.exit(main())

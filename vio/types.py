@@ -1,0 +1,543 @@
+"""Small typed data passed between the stages of vio.
+
+Conventions (the whole package follows them):
+
+* Timestamps are ``int64`` nanoseconds; seconds appear only in file formats.
+* ``T_A_B`` is a 4x4 homogeneous transform mapping B-coordinates into frame A,
+  so ``T_W_C = T_W_B @ T_B_C``. ``p_A_X`` is the position of X in frame A.
+* The body frame ``B`` is the IMU frame. EuRoC's ``T_BS`` is sensor -> body,
+  i.e. ``T_B_S``.
+* Quaternion order is always in the name: ``_xyzw`` (TUM, scipy) or ``_wxyz``
+  (EuRoC csv, GTSAM constructors).
+
+Sensor models use OpenCV underneath; ``cv2`` is imported lazily inside the
+methods so the kernel stays importable (and cheap) everywhere.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from vio.errors import VioError
+
+
+def _as_transform(T: Any, name: str) -> np.ndarray:
+    """Validate a 4x4 SE(3) matrix and return it as float64 (read-only)."""
+    T = np.array(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise VioError(f"{name}: expected a 4x4 transform, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise VioError(f"{name}: transform contains NaN or inf")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise VioError(f"{name}: last row must be 0 0 0 1, got {T[3].tolist()}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise VioError(f"{name}: rotation part is not orthonormal with det +1")
+    T.setflags(write=False)
+    return T
+
+
+def _frozen(a: Any, dtype: Any, shape_tail: tuple[int, ...], name: str) -> np.ndarray:
+    arr = np.ascontiguousarray(a, dtype=dtype)
+    if arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail:
+        raise VioError(f"{name}: expected shape (N, {', '.join(map(str, shape_tail))}), got {arr.shape}")
+    arr.setflags(write=False)
+    return arr
+
+
+# ----------------------------------------------------------------------------- cameras
+
+
+class DistortionModel(enum.Enum):
+    """Lens distortion models of the EuRoC / Kalibr ``sensor.yaml``."""
+
+    NONE = "none"
+    RADTAN = "radial-tangential"  # k1 k2 p1 p2 (OpenCV plumb-bob with k3 = 0)
+    EQUIDISTANT = "equidistant"  # k1 k2 k3 k4 (OpenCV fisheye)
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole camera with optional distortion.
+
+    Attributes:
+        width, height: image size [px].
+        fx, fy, cx, cy: intrinsics [px].
+        distortion_model: which model ``distortion`` holds.
+        distortion: (4,) coefficients (radtan: k1 k2 p1 p2; equidistant: k1..k4).
+        T_B_C: (4, 4) camera -> body transform (EuRoC ``T_BS``) [m].
+        rate_hz: nominal frame rate [Hz].
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion_model: DistortionModel = DistortionModel.NONE
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    T_B_C: np.ndarray = field(default_factory=lambda: np.eye(4))
+    rate_hz: float = 20.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "T_B_C", _as_transform(self.T_B_C, "camera T_B_C"))
+        object.__setattr__(self, "distortion", tuple(float(d) for d in self.distortion))
+        if self.width <= 0 or self.height <= 0:
+            raise VioError(f"camera: image size must be positive, got {self.width}x{self.height}")
+        if not (self.fx > 0 and self.fy > 0):
+            raise VioError(f"camera: focal lengths must be positive, got fx={self.fx} fy={self.fy}")
+        if len(self.distortion) != 4:
+            raise VioError(f"camera: expected 4 distortion coefficients, got {len(self.distortion)}")
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) intrinsic matrix [px]."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def dist_coeffs(self) -> np.ndarray:
+        """(4,) distortion coefficients in OpenCV's order for this model."""
+        if self.distortion_model is DistortionModel.NONE:
+            return np.zeros(4)
+        return np.asarray(self.distortion, dtype=np.float64)
+
+    def project(self, p_C: np.ndarray) -> np.ndarray:
+        """Project points in the camera frame.
+
+        Args:
+            p_C: (N, 3) points in the camera frame [m], z > 0.
+        Returns:
+            (N, 2) distorted pixel coordinates [px].
+        """
+        p_C = np.asarray(p_C, dtype=np.float64).reshape(-1, 3)
+        xy = p_C[:, :2] / p_C[:, 2:3]
+        return self.distort_normalized(xy)
+
+    def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
+        """Map (N, 2) normalised undistorted coordinates to (N, 2) distorted pixels [px]."""
+        import cv2
+
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if len(xy) == 0:
+            return np.zeros((0, 2))
+        pts = np.hstack([xy, np.ones((len(xy), 1))]).reshape(-1, 1, 3)
+        zero = np.zeros(3)
+        if self.distortion_model is DistortionModel.EQUIDISTANT:
+            uv, _ = cv2.fisheye.projectPoints(pts, zero, zero, self.K, self.dist_coeffs)
+        else:
+            uv, _ = cv2.projectPoints(pts, zero, zero, self.K, self.dist_coeffs)
+        return uv.reshape(-1, 2)
+
+    def undistort_points(self, uv: np.ndarray) -> np.ndarray:
+        """Map (N, 2) distorted pixels [px] to (N, 2) normalised undistorted coordinates."""
+        import cv2
+
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
+        if len(uv) == 0:
+            return np.zeros((0, 2))
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+        if self.distortion_model is DistortionModel.EQUIDISTANT:
+            xy = cv2.fisheye.undistortPoints(uv, self.K, self.dist_coeffs, criteria=criteria)
+        else:
+            xy = cv2.undistortPointsIter(uv, self.K, self.dist_coeffs, None, None, criteria)
+        return xy.reshape(-1, 2)
+
+    def unproject(self, uv: np.ndarray) -> np.ndarray:
+        """Map (N, 2) distorted pixels [px] to (N, 3) unit bearing vectors in the camera frame."""
+        xy = self.undistort_points(uv)
+        rays = np.hstack([xy, np.ones((len(xy), 1))])
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+@dataclass(frozen=True)
+class StereoRectification:
+    """Rectified stereo geometry (from ``cv2.stereoRectify``).
+
+    Attributes:
+        R_left, R_right: (3, 3) rotations mapping original camera coordinates into
+            the rectified camera frames (``R_Rl_Cl``, ``R_Rr_Cr``).
+        K: (3, 3) common intrinsics of both rectified images [px].
+        baseline_m: distance between the optical centres [m]; right = left + b x.
+        map_left, map_right: (x-map, y-map) float32 (H, W) pairs for ``cv2.remap``.
+    """
+
+    R_left: np.ndarray
+    R_right: np.ndarray
+    K: np.ndarray
+    baseline_m: float
+    map_left: tuple[np.ndarray, np.ndarray]
+    map_right: tuple[np.ndarray, np.ndarray]
+
+
+@dataclass(frozen=True)
+class StereoRig:
+    """Two calibrated cameras on one body. ``left`` is cam0, ``right`` is cam1."""
+
+    left: CameraModel
+    right: CameraModel
+
+    def __post_init__(self) -> None:
+        if (self.left.width, self.left.height) != (self.right.width, self.right.height):
+            raise VioError("stereo rig: left and right image sizes differ")
+
+    @property
+    def T_Cl_Cr(self) -> np.ndarray:
+        """(4, 4) right-camera -> left-camera transform [m]."""
+        return np.linalg.inv(self.left.T_B_C) @ self.right.T_B_C
+
+    @property
+    def baseline_m(self) -> float:
+        """Distance between the two optical centres [m]."""
+        return float(np.linalg.norm(self.T_Cl_Cr[:3, 3]))
+
+    def rectify(self, alpha: float = 0.0) -> StereoRectification:
+        """Compute rectification rotations, common intrinsics and remap tables.
+
+        ``alpha`` is OpenCV's free-scaling parameter (0: only valid pixels).
+        """
+        import cv2
+
+        size = (self.left.width, self.left.height)
+        T_Cr_Cl = np.linalg.inv(self.T_Cl_Cr)
+        R, t = T_Cr_Cl[:3, :3], T_Cr_Cl[:3, 3]
+        if self.left.distortion_model is DistortionModel.EQUIDISTANT:
+            R1, R2, P1, P2, _ = cv2.fisheye.stereoRectify(
+                self.left.K, self.left.dist_coeffs, self.right.K, self.right.dist_coeffs,
+                size, R, t, flags=cv2.CALIB_ZERO_DISPARITY, balance=alpha,
+            )
+            init = cv2.fisheye.initUndistortRectifyMap
+        else:
+            R1, R2, P1, P2, *_ = cv2.stereoRectify(
+                self.left.K, self.left.dist_coeffs, self.right.K, self.right.dist_coeffs,
+                size, R, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
+            )
+            init = cv2.initUndistortRectifyMap
+        maps = []
+        for cam, Ri, Pi in ((self.left, R1, P1), (self.right, R2, P2)):
+            maps.append(init(cam.K, cam.dist_coeffs, Ri, Pi[:3, :3], size, cv2.CV_32FC1))
+        return StereoRectification(
+            R_left=R1, R_right=R2, K=P1[:3, :3].copy(), baseline_m=float(-P2[0, 3] / P2[0, 0]),
+            map_left=(maps[0][0], maps[0][1]), map_right=(maps[1][0], maps[1][1]),
+        )
+
+
+# ----------------------------------------------------------------------------- IMU
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """Continuous-time IMU noise densities (EuRoC / Kalibr ``sensor.yaml``).
+
+    Attributes:
+        gyro_noise_density: white noise [rad / s / sqrt(Hz)].
+        gyro_random_walk: bias diffusion [rad / s^2 / sqrt(Hz)].
+        acc_noise_density: white noise [m / s^2 / sqrt(Hz)].
+        acc_random_walk: bias diffusion [m / s^3 / sqrt(Hz)].
+        rate_hz: nominal sample rate [Hz].
+        T_B_S: (4, 4) IMU -> body transform (identity for EuRoC: body = IMU).
+    """
+
+    gyro_noise_density: float
+    gyro_random_walk: float
+    acc_noise_density: float
+    acc_random_walk: float
+    rate_hz: float = 200.0
+    T_B_S: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "T_B_S", _as_transform(self.T_B_S, "imu T_B_S"))
+        for name in ("gyro_noise_density", "gyro_random_walk", "acc_noise_density", "acc_random_walk", "rate_hz"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise VioError(f"imu noise: {name} must be positive and finite, got {v}")
+
+
+@dataclass(frozen=True)
+class ImuBatch:
+    """IMU samples in the body (= IMU) frame.
+
+    Attributes:
+        t_ns: (N,) int64 timestamps [ns], strictly increasing.
+        gyro_rad_s: (N, 3) angular rate of B w.r.t. the world, in B [rad/s].
+        acc_m_s2: (N, 3) specific force in B [m/s^2] (reads +g upwards at rest).
+    """
+
+    t_ns: np.ndarray
+    gyro_rad_s: np.ndarray
+    acc_m_s2: np.ndarray
+
+    def __post_init__(self) -> None:
+        t = np.ascontiguousarray(self.t_ns, dtype=np.int64)
+        if t.ndim != 1:
+            raise VioError(f"imu batch: t_ns must be 1-D, got shape {t.shape}")
+        t.setflags(write=False)
+        object.__setattr__(self, "t_ns", t)
+        object.__setattr__(self, "gyro_rad_s", _frozen(self.gyro_rad_s, np.float64, (3,), "imu gyro_rad_s"))
+        object.__setattr__(self, "acc_m_s2", _frozen(self.acc_m_s2, np.float64, (3,), "imu acc_m_s2"))
+        if not (len(t) == len(self.gyro_rad_s) == len(self.acc_m_s2)):
+            raise VioError("imu batch: t_ns, gyro and acc lengths differ")
+        if len(t) > 1 and np.any(np.diff(t) <= 0):
+            i = int(np.argmax(np.diff(t) <= 0)) + 1
+            raise VioError(f"imu batch: timestamps not strictly increasing at sample {i}")
+        if not (np.all(np.isfinite(self.gyro_rad_s)) and np.all(np.isfinite(self.acc_m_s2))):
+            raise VioError("imu batch: NaN or inf in samples")
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def interpolate(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Linearly interpolate (gyro, acc), each (M, 3), at (M,) int64 times inside the span."""
+        t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        base = self.t_ns[0]
+        x = (self.t_ns - base).astype(np.float64)
+        q = (t_ns - base).astype(np.float64)
+        gyro = np.stack([np.interp(q, x, self.gyro_rad_s[:, k]) for k in range(3)], axis=1)
+        acc = np.stack([np.interp(q, x, self.acc_m_s2[:, k]) for k in range(3)], axis=1)
+        return gyro, acc
+
+    def slice(self, t0_ns: int, t1_ns: int) -> "ImuBatch":
+        """Samples covering [t0_ns, t1_ns] exactly.
+
+        Interior samples are kept; the two end samples are interpolated at t0 and
+        t1 (Kimera's interpolated borders), so integrating the batch covers the
+        interval with no gap or overlap. Requires the batch to span [t0, t1].
+        """
+        if t1_ns <= t0_ns:
+            raise VioError(f"imu slice: empty interval [{t0_ns}, {t1_ns}]")
+        if len(self.t_ns) == 0 or t0_ns < self.t_ns[0] or t1_ns > self.t_ns[-1]:
+            raise VioError(f"imu slice: [{t0_ns}, {t1_ns}] ns not covered by IMU samples")
+        inner = (self.t_ns > t0_ns) & (self.t_ns < t1_ns)
+        ends = np.array([t0_ns, t1_ns], dtype=np.int64)
+        g_end, a_end = self.interpolate(ends)
+        t = np.concatenate([ends[:1], self.t_ns[inner], ends[1:]])
+        g = np.concatenate([g_end[:1], self.gyro_rad_s[inner], g_end[1:]])
+        a = np.concatenate([a_end[:1], self.acc_m_s2[inner], a_end[1:]])
+        return ImuBatch(t, g, a)
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+@dataclass(frozen=True)
+class StereoFrame:
+    """One synchronised stereo pair.
+
+    Attributes:
+        index: 0-based index among the paired frames of the sequence.
+        t_ns: timestamp [ns].
+        left, right: (H, W) uint8 grayscale images (cam0, cam1), distorted as recorded.
+    """
+
+    index: int
+    t_ns: int
+    left: np.ndarray
+    right: np.ndarray
+
+
+class TrackingStatus(enum.Enum):
+    """Frontend health for one frame."""
+
+    OK = "ok"
+    FEW_FEATURES = "few_features"
+    LOST = "lost"
+
+
+@dataclass(frozen=True)
+class FrameObservations:
+    """Frontend -> backend contract for one frame (struct of arrays).
+
+    Attributes:
+        t_ns: frame timestamp [ns].
+        track_ids: (N,) int64 stable landmark ids.
+        uv_left: (N, 2) distorted pixel coordinates in cam0 [px].
+        uv_right: (N, 2) distorted pixel coordinates in cam1 [px], NaN where unmatched.
+        is_keyframe: whether the backend should create a state for this frame.
+        status: tracking health.
+        R_Cprev_Ccur: optional (3, 3) frontend rotation estimate, left camera.
+    """
+
+    t_ns: int
+    track_ids: np.ndarray
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+    is_keyframe: bool = False
+    status: TrackingStatus = TrackingStatus.OK
+    R_Cprev_Ccur: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        ids = np.ascontiguousarray(self.track_ids, dtype=np.int64).reshape(-1)
+        object.__setattr__(self, "track_ids", ids)
+        object.__setattr__(self, "uv_left", np.asarray(self.uv_left, dtype=np.float64).reshape(-1, 2))
+        object.__setattr__(self, "uv_right", np.asarray(self.uv_right, dtype=np.float64).reshape(-1, 2))
+        if not (len(ids) == len(self.uv_left) == len(self.uv_right)):
+            raise VioError("frame observations: track_ids, uv_left and uv_right lengths differ")
+
+    def __len__(self) -> int:
+        return len(self.track_ids)
+
+
+@dataclass(frozen=True)
+class KeyframeState:
+    """Estimated navigation state at a keyframe (numpy only, no GTSAM types).
+
+    Attributes:
+        kf_index: 0-based keyframe number.
+        t_ns: timestamp [ns].
+        T_W_B: (4, 4) body -> world pose [m].
+        v_W: (3,) body velocity in the world frame [m/s].
+        bias_acc: (3,) accelerometer bias [m/s^2].
+        bias_gyro: (3,) gyroscope bias [rad/s].
+        covariance: optional (15, 15) marginal covariance (GTSAM tangent order).
+    """
+
+    kf_index: int
+    t_ns: int
+    T_W_B: np.ndarray
+    v_W: np.ndarray
+    bias_acc: np.ndarray
+    bias_gyro: np.ndarray
+    covariance: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class LoopConstraint:
+    """A verified loop closure between two keyframes.
+
+    Attributes:
+        query_kf, match_kf: keyframe indices (query is the newer one).
+        T_match_query: (4, 4) pose of the query body in the match body frame [m].
+        num_inliers: PnP/3D-3D inlier count.
+        score: appearance similarity score.
+        covariance: (6, 6) covariance of T_match_query (GTSAM tangent order rot, trans).
+    """
+
+    query_kf: int
+    match_kf: int
+    T_match_query: np.ndarray
+    num_inliers: int
+    score: float
+    covariance: np.ndarray | None = None
+
+
+# ----------------------------------------------------------------------------- trajectory
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Timestamped poses of a frame X (default the body B) in a world frame W.
+
+    Attributes:
+        t_ns: (N,) int64 timestamps [ns], strictly increasing.
+        p_W_X: (N, 3) positions of X in W [m].
+        R_W_X: (N, 3, 3) rotations X -> W.
+        frame: name of the moving frame ("B" = body/IMU, "C0" = cam0, ...).
+
+    Methods return new objects; arrays are read-only, nothing mutates in place.
+    """
+
+    t_ns: np.ndarray
+    p_W_X: np.ndarray
+    R_W_X: np.ndarray
+    frame: str = "B"
+
+    def __post_init__(self) -> None:
+        t = np.ascontiguousarray(self.t_ns, dtype=np.int64).reshape(-1)
+        t.setflags(write=False)
+        object.__setattr__(self, "t_ns", t)
+        object.__setattr__(self, "p_W_X", _frozen(self.p_W_X, np.float64, (3,), "trajectory positions"))
+        object.__setattr__(self, "R_W_X", _frozen(self.R_W_X, np.float64, (3, 3), "trajectory rotations"))
+        if not (len(t) == len(self.p_W_X) == len(self.R_W_X)):
+            raise VioError("trajectory: t_ns, positions and rotations lengths differ")
+
+    # -- construction / conversion
+    @classmethod
+    def from_quat_xyzw(cls, t_ns: np.ndarray, p_W_X: np.ndarray, q_W_X_xyzw: np.ndarray, frame: str = "B") -> "Trajectory":
+        """Build from (N, 4) quaternions in x y z w order (need not be normalised)."""
+        q = np.asarray(q_W_X_xyzw, dtype=np.float64).reshape(-1, 4)
+        R = Rotation.from_quat(q).as_matrix() if len(q) else np.zeros((0, 3, 3))
+        return cls(t_ns, p_W_X, R, frame)
+
+    @classmethod
+    def from_matrices(cls, t_ns: np.ndarray, T_W_X: np.ndarray, frame: str = "B") -> "Trajectory":
+        """Build from (N, 4, 4) poses."""
+        T = np.asarray(T_W_X, dtype=np.float64).reshape(-1, 4, 4)
+        return cls(t_ns, T[:, :3, 3], T[:, :3, :3], frame)
+
+    def quat_xyzw(self) -> np.ndarray:
+        """(N, 4) unit quaternions, x y z w order, w >= 0."""
+        if len(self) == 0:
+            return np.zeros((0, 4))
+        q = Rotation.from_matrix(self.R_W_X).as_quat()
+        return q * np.where(q[:, 3:4] < 0, -1.0, 1.0)
+
+    def quat_wxyz(self) -> np.ndarray:
+        """(N, 4) unit quaternions, w x y z order, w >= 0."""
+        return self.quat_xyzw()[:, [3, 0, 1, 2]]
+
+    def matrices(self) -> np.ndarray:
+        """(N, 4, 4) poses T_W_X."""
+        T = np.zeros((len(self), 4, 4))
+        T[:, :3, :3] = self.R_W_X
+        T[:, :3, 3] = self.p_W_X
+        T[:, 3, 3] = 1.0
+        return T
+
+    # -- queries
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_ns[-1] - self.t_ns[0]) * 1e-9 if len(self) > 1 else 0.0
+
+    def path_length_m(self) -> float:
+        """Total travelled distance [m]."""
+        return float(np.linalg.norm(np.diff(self.p_W_X, axis=0), axis=1).sum()) if len(self) > 1 else 0.0
+
+    # -- new trajectories
+    def subset(self, index: np.ndarray | slice) -> "Trajectory":
+        """Poses at an index array, boolean mask or slice."""
+        return Trajectory(self.t_ns[index], self.p_W_X[index], self.R_W_X[index], self.frame)
+
+    def transformed(self, T_V_W: np.ndarray, scale: float = 1.0) -> "Trajectory":
+        """Express in another world frame V: p' = s R p + t, R' = R R_W_X."""
+        T_V_W = np.asarray(T_V_W, dtype=np.float64)
+        R, t = T_V_W[:3, :3], T_V_W[:3, 3]
+        return Trajectory(self.t_ns, scale * self.p_W_X @ R.T + t, R @ self.R_W_X, self.frame)
+
+    def with_frame(self, T_X_Y: np.ndarray, frame: str) -> "Trajectory":
+        """Poses of another rigidly attached frame Y: T_W_Y = T_W_X @ T_X_Y."""
+        T_X_Y = np.asarray(T_X_Y, dtype=np.float64)
+        p = self.p_W_X + self.R_W_X @ T_X_Y[:3, 3]
+        return Trajectory(self.t_ns, p, self.R_W_X @ T_X_Y[:3, :3], frame)
+
+    def time_shifted(self, offset_ns: int) -> "Trajectory":
+        """Same poses with every timestamp moved by ``offset_ns``."""
+        return Trajectory(self.t_ns + np.int64(offset_ns), self.p_W_X, self.R_W_X, self.frame)
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Everything one VIO run produced (numpy only).
+
+    Attributes:
+        trajectory: best final body poses, one per processed stereo frame.
+        trajectory_online: causal estimate at each frame as it was emitted.
+        keyframes: keyframe states in order.
+        landmarks_W: (M, 3) map points in the world frame [m].
+        loops: accepted loop closures.
+        stats: JSON-serialisable statistics.
+    """
+
+    trajectory: Trajectory
+    trajectory_online: Trajectory
+    keyframes: list[KeyframeState]
+    landmarks_W: np.ndarray
+    loops: list[LoopConstraint] = field(default_factory=list)
+    stats: dict[str, Any] = field(default_factory=dict)
