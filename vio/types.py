@@ -145,7 +145,7 @@ class CameraModel:
         if self.distortion_model is DistortionModel.EQUIDISTANT:
             xy = cv2.fisheye.undistortPoints(uv, self.K, self.dist_coeffs, criteria=criteria)
         else:
-            xy = cv2.undistortPointsIter(uv, self.K, self.dist_coeffs, None, None, criteria)
+            xy = cv2.undistortPoints(uv, self.K, self.dist_coeffs, None, None, None, criteria)
         return xy.reshape(-1, 2)
 
     def unproject(self, uv: np.ndarray) -> np.ndarray:
@@ -173,6 +173,35 @@ class StereoRectification:
     baseline_m: float
     map_left: tuple[np.ndarray, np.ndarray]
     map_right: tuple[np.ndarray, np.ndarray]
+
+
+@dataclass(frozen=True)
+class RectifiedStereoCamera:
+    """The ideal (rectified, undistorted) stereo camera the backend works with.
+
+    Both rectified images share ``fx, fy, cx, cy``; a point at depth z in the
+    rectified left frame has disparity ``u_left - u_right = fx * baseline_m / z``.
+
+    Attributes:
+        fx, fy, cx, cy: rectified intrinsics [px].
+        baseline_m: stereo baseline [m] (> 0).
+        T_B_Rl: (4, 4) rectified-left-camera -> body transform [m].
+        width, height: rectified image size [px].
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline_m: float
+    T_B_Rl: np.ndarray
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "T_B_Rl", _as_transform(self.T_B_Rl, "rectified camera T_B_Rl"))
+        if not (self.baseline_m > 0 and self.fx > 0 and self.fy > 0):
+            raise VioError("rectified stereo camera: baseline and focal lengths must be positive")
 
 
 @dataclass(frozen=True)
@@ -205,7 +234,7 @@ class StereoRig:
 
         size = (self.left.width, self.left.height)
         T_Cr_Cl = np.linalg.inv(self.T_Cl_Cr)
-        R, t = T_Cr_Cl[:3, :3], T_Cr_Cl[:3, 3]
+        R, t = T_Cr_Cl[:3, :3].copy(), T_Cr_Cl[:3, 3].reshape(3, 1).copy()
         if self.left.distortion_model is DistortionModel.EQUIDISTANT:
             R1, R2, P1, P2, _ = cv2.fisheye.stereoRectify(
                 self.left.K, self.left.dist_coeffs, self.right.K, self.right.dist_coeffs,
@@ -224,6 +253,17 @@ class StereoRig:
         return StereoRectification(
             R_left=R1, R_right=R2, K=P1[:3, :3].copy(), baseline_m=float(-P2[0, 3] / P2[0, 0]),
             map_left=(maps[0][0], maps[0][1]), map_right=(maps[1][0], maps[1][1]),
+        )
+
+    def rectified_camera(self, rect: StereoRectification) -> RectifiedStereoCamera:
+        """The ideal stereo camera of a rectification of this rig (what the backend needs)."""
+        T_Cl_Rl = np.eye(4)
+        T_Cl_Rl[:3, :3] = np.asarray(rect.R_left).T
+        K = rect.K
+        return RectifiedStereoCamera(
+            fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]),
+            baseline_m=rect.baseline_m, T_B_Rl=self.left.T_B_C @ T_Cl_Rl,
+            width=self.left.width, height=self.left.height,
         )
 
 
@@ -355,11 +395,13 @@ class FrameObservations:
     Attributes:
         t_ns: frame timestamp [ns].
         track_ids: (N,) int64 stable landmark ids.
-        uv_left: (N, 2) distorted pixel coordinates in cam0 [px].
-        uv_right: (N, 2) distorted pixel coordinates in cam1 [px], NaN where unmatched.
+        uv_left: (N, 2) pixel coordinates in the *rectified* left image [px]
+            (see :class:`RectifiedStereoCamera`).
+        uv_right: (N, 2) pixel coordinates in the rectified right image [px], NaN
+            where unmatched; same row as uv_left up to noise.
         is_keyframe: whether the backend should create a state for this frame.
         status: tracking health.
-        R_Cprev_Ccur: optional (3, 3) frontend rotation estimate, left camera.
+        R_Cprev_Ccur: optional (3, 3) frontend rotation estimate, rectified left camera.
     """
 
     t_ns: int
