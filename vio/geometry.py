@@ -1,0 +1,49 @@
+"""Small SE(3)/SO(3) helpers on numpy arrays (scipy ``Rotation`` underneath)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from vio.types import ImuBatch
+
+
+def integrate_gyro(imu: ImuBatch, bias_gyro: np.ndarray | None = None) -> np.ndarray:
+    """Rotation of the body between the first and last sample of ``imu``.
+
+    Midpoint integration of the bias-corrected rates.
+
+    Args:
+        imu: samples covering the interval, gyro in the body frame [rad/s].
+        bias_gyro: (3,) gyroscope bias [rad/s] (zero if None).
+    Returns:
+        (3, 3) ``R_Bstart_Bend`` (maps end-body coordinates into start-body ones).
+    """
+    if len(imu) < 2:
+        return np.eye(3)
+    w = imu.gyro_rad_s - (np.zeros(3) if bias_gyro is None else np.asarray(bias_gyro))
+    dt = np.diff(imu.t_ns).astype(np.float64) * 1e-9
+    steps = Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * dt[:, None])
+    R = Rotation.identity()
+    for step in steps:
+        R = R * step
+    return R.as_matrix()
+
+
+def se3_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of a (4, 4) rigid transform (or a (N, 4, 4) stack)."""
+    T = np.asarray(T, dtype=np.float64)
+    R = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = R
+    out[..., :3, 3] = -(R @ T[..., :3, 3:4])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(4, 4) transform from a (3, 3) rotation and (3,) translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
