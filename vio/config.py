@@ -1,0 +1,73 @@
+"""The whole effective configuration of a run: one frozen dataclass per module.
+
+Defaults are EuRoC values. ``load_config(path)`` overrides them from a YAML
+file; unknown keys and wrong types fail with one line naming the key
+(``ConfigError``). ``dump_config`` writes the full effective configuration,
+derived from the dataclasses, so each parameter is declared in exactly one
+place (beside its module's code).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from vio.backend.config import BackendConfig
+from vio.configtools import from_mapping, to_mapping
+from vio.errors import ConfigError
+from vio.frontend.config import FrontendConfig
+
+
+@dataclass(frozen=True)
+class VioConfig:
+    """Configuration of :class:`vio.pipeline.Pipeline`.
+
+    Attributes:
+        frontend: OpenCV tracking parameters.
+        backend: GTSAM smoother parameters (calibration itself comes from the dataset).
+        seed: seed of every random stream (RANSAC is seeded through OpenCV's RNG).
+    """
+
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    seed: int = 0
+
+
+def load_config(path: str | Path | None) -> VioConfig:
+    """Defaults overridden by the YAML file at ``path`` (None: defaults)."""
+    if path is None:
+        return VioConfig()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
+        raise ConfigError(f"{where}: not valid YAML ({getattr(err, 'problem', err)})") from err
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    try:
+        cfg = from_mapping(VioConfig, data)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from err
+    for part in (cfg.frontend, cfg.backend):
+        validated = getattr(part, "validated", None)
+        if validated is not None:
+            try:
+                validated()
+            except ConfigError as err:
+                raise ConfigError(f"{path}: {err}") from err
+    return cfg
+
+
+def dump_config(cfg: VioConfig) -> str:
+    """The full effective configuration as YAML text."""
+    return "# vio effective configuration (all keys; units in the key names)\n" + yaml.safe_dump(
+        to_mapping(cfg), sort_keys=False
+    )
