@@ -1,0 +1,137 @@
+"""The VIO pipeline: frames + IMU in, a trajectory and a map out.
+
+Which folder owns which step:
+
+* ``vio.datasets``  reads the EuRoC folder and decodes images lazily,
+* ``vio.frontend``  rectifies, tracks and matches features (OpenCV),
+* ``vio.backend``   preintegrates the IMU and smooths keyframe states (GTSAM),
+* this module       wires them; it writes no files and never reads ground truth.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from vio.backend.smoother import FrameEstimate, Smoother
+from vio.config import VioConfig
+from vio.errors import InitError
+from vio.frontend.tracker import StereoTracker
+from vio.geometry import integrate_gyro
+from vio.types import ImuBatch, ImuNoise, RunResult, StereoFrame, StereoRig, Trajectory
+
+
+class Sequence(Protocol):
+    """What the pipeline needs of a dataset (``vio.datasets.euroc.EurocSequence`` is one)."""
+
+    rig: StereoRig
+    imu_noise: ImuNoise
+    frame_t_ns: np.ndarray
+
+    def frames_with_imu(self, start_s: float = 0.0, seconds: float | None = None) -> Iterator[tuple[StereoFrame, ImuBatch | None]]: ...
+
+    def index_range(self, start_s: float = 0.0, seconds: float | None = None) -> range: ...
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Reported after every frame: ``done`` of ``total`` frames, the online estimate (None while initialising)."""
+
+    done: int
+    total: int
+    estimate: FrameEstimate | None
+    tracks: int
+
+
+class Pipeline:
+    """Stereo-inertial odometry over one sequence: ``Pipeline(config).run(sequence)``."""
+
+    def __init__(self, config: VioConfig | None = None) -> None:
+        self.config = config or VioConfig()
+
+    def run(
+        self,
+        seq: Sequence,
+        start_s: float = 0.0,
+        seconds: float | None = None,
+        progress: Callable[[Progress], None] | None = None,
+    ) -> RunResult:
+        """Estimate body poses T_W_B for the frames of ``seq`` in [start_s, start_s + seconds]."""
+        cfg = self.config
+        tracker = StereoTracker(seq.rig, cfg.frontend)
+        smoother = Smoother(tracker.camera, seq.imu_noise, cfg.backend)
+        total = len(seq.index_range(start_s, seconds))
+        online_t: list[int] = []
+        online_T: list[np.ndarray] = []
+        ms = {"decode": 0.0, "frontend": 0.0, "backend": 0.0}
+        tracks_per_frame: list[int] = []
+        wall0 = time.perf_counter()
+        frames = seq.frames_with_imu(start_s, seconds)
+        for done in range(1, total + 1):
+            tic = time.perf_counter()
+            frame, imu = next(frames)
+            t_decoded = time.perf_counter()
+            R_Bprev_Bcur = None
+            if imu is not None:
+                smoother.add_imu(imu)
+                R_Bprev_Bcur = integrate_gyro(imu)
+            obs = tracker.track(frame, R_Bprev_Bcur)
+            t_tracked = time.perf_counter()
+            estimate = smoother.add_frame(obs)
+            t_done = time.perf_counter()
+            ms["decode"] += (t_decoded - tic) * 1e3
+            ms["frontend"] += (t_tracked - t_decoded) * 1e3
+            ms["backend"] += (t_done - t_tracked) * 1e3
+            tracks_per_frame.append(len(obs))
+            if estimate is not None:
+                online_t.append(estimate.t_ns)
+                online_T.append(estimate.T_W_B)
+            if progress is not None:
+                progress(Progress(done, total, estimate, len(obs)))
+        wall_s = time.perf_counter() - wall0
+
+        backend_stats = smoother.stats()
+        if not smoother.initialised:
+            reason = backend_stats.get("init_wait_reason") or "no reason recorded"
+            raise InitError(f"the sequence ended before the estimator initialised ({reason})")
+        trajectory = smoother.trajectory()
+        online = (
+            Trajectory.from_matrices(np.asarray(online_t, np.int64), np.stack(online_T))
+            if online_t else Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+        )
+        duration_s = float(seq.frame_t_ns[seq.index_range(start_s, seconds)][-1]
+                           - seq.frame_t_ns[seq.index_range(start_s, seconds)][0]) * 1e-9 if total > 1 else 0.0
+        stats = {
+            "frames": total,
+            "frames_estimated": len(trajectory),
+            "keyframes": backend_stats.get("keyframes"),
+            "sequence_duration_s": duration_s,
+            "wall_time_s": wall_s,
+            "real_time_factor": duration_s / wall_s if wall_s > 0 else None,
+            "frames_per_s": total / wall_s if wall_s > 0 else None,
+            "time_per_stage_ms": {k: {"total": v, "per_frame": v / max(total, 1)} for k, v in ms.items()},
+            "tracked_features_per_frame": tracks_per_frame,
+            "peak_rss_mb": peak_rss_mb(),
+            "frontend": tracker.stats(),
+            "backend": backend_stats,
+        }
+        return RunResult(
+            trajectory=trajectory,
+            trajectory_online=online,
+            keyframes=smoother.keyframes(),
+            landmarks_W=smoother.landmarks(),
+            loops=[],
+            stats=stats,
+        )
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process [MiB]."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)
