@@ -496,6 +496,9 @@ class Trajectory:
         object.__setattr__(self, "R_W_X", _frozen(self.R_W_X, np.float64, (3, 3), "trajectory rotations"))
         if not (len(t) == len(self.p_W_X) == len(self.R_W_X)):
             raise VioError("trajectory: t_ns, positions and rotations lengths differ")
+        if len(t) > 1 and np.any(np.diff(t) <= 0):
+            i = int(np.argmax(np.diff(t) <= 0)) + 1
+            raise VioError(f"trajectory: timestamps not strictly increasing at pose {i}")
 
     # -- construction / conversion
     @classmethod

@@ -1,0 +1,81 @@
+"""``vio demo``: synth -> run -> eval on the embedded default sequence, then print the ATE.
+
+The generated sequence is cached (``$XDG_CACHE_HOME/vio`` or ``~/.cache/vio``),
+so a second demo skips the rendering.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="generate a synthetic sequence, run the VIO on it and evaluate it",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("vio_demo"), help="folder for the run and its report")
+    p.add_argument("--seconds", type=float, default=30.0, help="length of the synthetic sequence [s]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic sequence")
+    p.add_argument("--no-cache", action="store_true", help="regenerate the sequence even if cached")
+    p.set_defaults(func=run)
+
+
+def cache_dir() -> Path:
+    """Where generated sequences are cached."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "vio"
+
+
+def synth_cached(seconds: float, seed: int, refresh: bool = False, loop: bool = False,
+                 trajectory_tum: Path | None = None, imu_csv: Path | None = None) -> Path:
+    """Path of a generated sequence, rendering it only if it is not cached yet."""
+    from tqdm import tqdm
+
+    from vio import __version__
+    from vio.datasets.synthetic import SynthConfig, generate
+
+    kind = "semireal" if trajectory_tum is not None else ("loop" if loop else "synth")
+    folder = cache_dir() / f"{kind}-{seconds:g}s-seed{seed}-v{__version__}"
+    if (folder / "mav0" / "cam0" / "data.csv").is_file() and not refresh:
+        print(f"using cached sequence {folder}")
+        return folder
+    cfg = SynthConfig(seconds=seconds, seed=seed, loop=loop,
+                      trajectory_tum=None if trajectory_tum is None else str(trajectory_tum),
+                      imu_csv=None if imu_csv is None else str(imu_csv))
+    with tqdm(desc=f"vio synth {folder.name}", unit="frame", leave=False) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        generate(folder, cfg, progress=progress)
+    print(f"generated {folder}")
+    return folder
+
+
+def run(args: argparse.Namespace) -> int:
+    from vio.commands.run import run_dataset
+    from vio.datasets.euroc import open_euroc
+    from vio.datasets.info import format_info, summarize
+    from vio.eval.config import Alignment, EvalConfig
+    from vio.eval.evaluate import evaluate
+    from vio.eval.report import write_report
+
+    dataset = synth_cached(args.seconds, args.seed, refresh=args.no_cache)
+    seq = open_euroc(dataset)
+    print(format_info(summarize(seq)))
+    run_dir = run_dataset(dataset, Path(args.out) / "run")
+    from vio.datasets.trajectory_io import read_tum
+
+    est = read_tum(run_dir / "trajectory.txt")
+    assert seq.ground_truth is not None  # the generator always writes it
+    lines = []
+    for align in (Alignment.POSYAW, Alignment.SE3):
+        res = evaluate(seq.ground_truth, est, EvalConfig(align=align))
+        out = Path(args.out) / f"eval_{align.value}"
+        rep = write_report(res, out, inputs={"gt": str(dataset), "est": str(run_dir / "trajectory.txt")})
+        lines.append(f"ATE RMSE ({align.value} aligned): {rep['ate']['rmse'] * 100:.2f} cm over {rep['pairs']} poses"
+                     f"  -> report {out / 'report.html'}")
+    print("\n".join(lines))
+    return 0
