@@ -13,6 +13,7 @@ seconds (``1403715273.262142976`` -> ``1403715273262142976``).
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -75,7 +76,7 @@ def read_table(path: str | Path, ncols: int | tuple[int, ...], *, allow_empty: b
             if not rows:
                 header = [h.strip() for h in _WS.split(s.lstrip("#%").strip()) if h.strip()]
             continue
-        tokens = [t for t in _WS.split(s) if t]
+        tokens = s.replace(",", " ").split()
         if len(tokens) not in counts:
             want = " or ".join(str(c) for c in counts)
             raise DatasetError(path, f"expected {want} columns, found {len(tokens)}", row=lineno)
@@ -93,8 +94,16 @@ def float_columns(table: Table, cols: slice | list[int], *, allow_nonfinite: boo
     ``allow_nonfinite``) the first NaN/inf.
     """
     picked = [r[cols] if isinstance(cols, slice) else [r[c] for c in cols] for r in table.rows]
+    width = len(picked[0]) if picked else 0
     try:
-        arr = np.array(picked, dtype=np.float64)
+        if any(len(r) != width for r in picked):
+            raise ValueError("ragged")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            flat = np.fromstring(" ".join(" ".join(r) for r in picked), dtype=np.float64, sep=" ")
+        if flat.size != width * len(picked):
+            raise ValueError("not all numbers")
+        arr = flat.reshape(len(picked), width)
     except ValueError:
         for i, r in enumerate(picked):
             for tok in r:
@@ -102,7 +111,7 @@ def float_columns(table: Table, cols: slice | list[int], *, allow_nonfinite: boo
                     float(tok)
                 except ValueError:
                     raise DatasetError(table.path, f"not a number: {tok!r}", row=int(table.line_numbers[i])) from None
-        raise
+        arr = np.array(picked, dtype=np.float64)
     if arr.ndim == 1:
         arr = arr.reshape(len(picked), -1)
     if not allow_nonfinite:
