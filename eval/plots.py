@@ -1,0 +1,256 @@
+"""Diagnostic plots of one evaluation (matplotlib, Agg canvas, no display, no pyplot state).
+
+Every function takes an :class:`~vio.eval.evaluate.EvalResult` and returns a
+``matplotlib.figure.Figure``; :func:`render_all` returns PNG bytes by name.
+Colours are fixed: ground truth dark grey, estimate blue, errors ``viridis``.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from scipy.spatial.transform import Rotation
+
+from vio.eval.evaluate import EvalResult
+
+GT_COLOR = "#404040"
+EST_COLOR = "#1f77b4"
+LOOP_COLOR = "#d62728"
+ERR_CMAP = "viridis"
+DPI = 110
+
+__all__ = ["render_all", "fig_trajectory", "fig_xyz", "fig_rpy", "fig_ate", "fig_error_map", "fig_segments", "fig_rpe", "to_png"]
+
+
+def _figure(w: float, h: float) -> Figure:
+    fig = Figure(figsize=(w, h), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def to_png(fig: Figure) -> bytes:
+    """PNG bytes of a figure."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    return buf.getvalue()
+
+
+MAX_LINE_POINTS = 5000
+"""Lines are drawn through at most this many evenly strided poses (plots stay fast at 100k poses)."""
+
+
+def _ix(n: int) -> np.ndarray:
+    """Strided indices for plotting, always including the last pose."""
+    step = max(1, int(np.ceil(n / MAX_LINE_POINTS)))
+    idx = np.arange(0, n, step)
+    return idx if idx[-1] == n - 1 else np.append(idx, n - 1)
+
+
+def _t_s(res: EvalResult) -> np.ndarray:
+    return (res.gt.t_ns - res.gt.t_ns[0]).astype(np.float64) * 1e-9
+
+
+def _loop_pairs(res: EvalResult, loops: Sequence[dict] | None) -> list[tuple[int, int]]:
+    """Indices into the matched trajectories of each loop closure (nearest matched stamps)."""
+    out = []
+    t = res.est.t_ns
+    for lp in loops or []:
+        try:
+            q, m = int(lp["query_t_ns"]), int(lp["match_t_ns"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        iq = int(np.clip(np.searchsorted(t, q), 0, len(t) - 1))
+        im = int(np.clip(np.searchsorted(t, m), 0, len(t) - 1))
+        out.append((iq, im))
+    return out
+
+
+def fig_trajectory(res: EvalResult, loops: Sequence[dict] | None = None) -> Figure:
+    """Top view (x-y) and side view (x-z) of the aligned estimate vs the ground truth."""
+    fig = _figure(11, 5)
+    axes = fig.subplots(1, 2)
+    ix = _ix(len(res.gt))
+    pg, pe = res.gt.p_W_X[ix], res.est_aligned.p_W_X[ix]
+    lp = _loop_pairs(res, loops)
+    pe_full = res.est_aligned.p_W_X
+    for ax, (a, b), title in zip(axes, [(0, 1), (0, 2)], ["Top view (x-y)", "Side view (x-z)"]):
+        ax.plot(pg[:, a], pg[:, b], color=GT_COLOR, lw=1.4, ls="--", label="ground truth")
+        ax.plot(pe[:, a], pe[:, b], color=EST_COLOR, lw=1.4, label=f"estimate ({res.alignment.method.value}-aligned)")
+        ax.plot(pg[0, a], pg[0, b], "o", color="#2ca02c", ms=7, label="start")
+        ax.plot(pg[-1, a], pg[-1, b], "s", color="#ff7f0e", ms=7, label="end")
+        for k, (iq, im) in enumerate(lp):
+            ax.plot([pe_full[iq, a], pe_full[im, a]], [pe_full[iq, b], pe_full[im, b]], color=LOOP_COLOR, lw=1.0,
+                    marker=".", label="loop closure" if k == 0 else None)
+        ax.set_xlabel(f"{'xyz'[a]} [m]")
+        ax.set_ylabel(f"{'xyz'[b]} [m]")
+        ax.set_title(title)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    return fig
+
+
+def fig_xyz(res: EvalResult) -> Figure:
+    """x, y, z over time, estimate vs ground truth."""
+    fig = _figure(10, 6.5)
+    axes = fig.subplots(3, 1, sharex=True)
+    ix = _ix(len(res.gt))
+    t = _t_s(res)[ix]
+    for k, ax in enumerate(axes):
+        ax.plot(t, res.gt.p_W_X[ix, k], color=GT_COLOR, ls="--", lw=1.2, label="ground truth")
+        ax.plot(t, res.est_aligned.p_W_X[ix, k], color=EST_COLOR, lw=1.2, label="estimate")
+        ax.set_ylabel(f"{'xyz'[k]} [m]")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[0].set_title("Position over time (ground-truth world frame)")
+    axes[-1].set_xlabel("time since first matched pose [s]")
+    return fig
+
+
+def _rpy_deg(R: np.ndarray) -> np.ndarray:
+    ypr = Rotation.from_matrix(R).as_euler("ZYX")  # intrinsic z-y'-x'': yaw, pitch, roll
+    return np.degrees(np.unwrap(ypr[:, ::-1], axis=0))
+
+
+def fig_rpy(res: EvalResult) -> Figure:
+    """Roll, pitch, yaw (z-y'-x'' Euler angles, unwrapped) over time."""
+    fig = _figure(10, 6.5)
+    axes = fig.subplots(3, 1, sharex=True)
+    ix = _ix(len(res.gt))
+    t = _t_s(res)[ix]
+    g, e = _rpy_deg(res.gt.R_W_X[ix]), _rpy_deg(res.est_aligned.R_W_X[ix])
+    # put the estimate on the same 360-degree branch as the ground truth at the start
+    e = e - 360.0 * np.round((e[0] - g[0]) / 360.0)
+    for k, (ax, name) in enumerate(zip(axes, ["roll", "pitch", "yaw"])):
+        ax.plot(t, g[:, k], color=GT_COLOR, ls="--", lw=1.2, label="ground truth")
+        ax.plot(t, e[:, k], color=EST_COLOR, lw=1.2, label="estimate")
+        ax.set_ylabel(f"{name} [deg]")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[0].set_title("Orientation over time (roll-pitch-yaw, z-y'-x'' convention)")
+    axes[-1].set_xlabel("time since first matched pose [s]")
+    return fig
+
+
+def fig_ate(res: EvalResult) -> Figure:
+    """Absolute translation and rotation error over time."""
+    fig = _figure(10, 5.5)
+    a1, a2 = fig.subplots(2, 1, sharex=True)
+    ix = _ix(len(res.gt))
+    t = _t_s(res)[ix]
+    st, sr = res.ate_stats(), res.ate_rot_stats()
+    a1.plot(t, res.ate_trans_m[ix], color=EST_COLOR, lw=1.0, label="translation error")
+    a1.axhline(st["rmse"], color="#d62728", ls="--", lw=1.0, label=f"rmse {st['rmse']:.3f} m")
+    a1.axhline(st["median"], color="#ff7f0e", ls=":", lw=1.0, label=f"median {st['median']:.3f} m")
+    a1.set_ylabel("ATE translation [m]")
+    a1.legend(loc="best", fontsize=8)
+    a1.set_title(f"Absolute trajectory error ({res.alignment.method.value} alignment)")
+    a2.plot(t, res.ate_rot_deg[ix], color="#9467bd", lw=1.0, label="rotation error")
+    a2.axhline(sr["rmse"], color="#d62728", ls="--", lw=1.0, label=f"rmse {sr['rmse']:.2f} deg")
+    a2.set_ylabel("ATE rotation [deg]")
+    a2.set_xlabel("time since first matched pose [s]")
+    a2.legend(loc="best", fontsize=8)
+    for ax in (a1, a2):
+        ax.grid(True, alpha=0.3)
+        ax.set_ylim(bottom=0)
+    return fig
+
+
+def fig_error_map(res: EvalResult) -> Figure:
+    """Top view of the aligned estimate coloured by its translation error."""
+    fig = _figure(7.5, 6)
+    ax = fig.subplots()
+    ix = _ix(len(res.gt))
+    p = res.est_aligned.p_W_X[ix, :2]
+    ax.plot(res.gt.p_W_X[ix, 0], res.gt.p_W_X[ix, 1], color=GT_COLOR, ls="--", lw=0.8, alpha=0.6, label="ground truth")
+    seg = np.stack([p[:-1], p[1:]], axis=1)
+    e_ix = res.ate_trans_m[ix]
+    err = 0.5 * (e_ix[:-1] + e_ix[1:])
+    lc = LineCollection(seg, cmap=ERR_CMAP, linewidths=2.5)
+    lc.set_array(err)
+    ax.add_collection(lc)
+    cb = fig.colorbar(lc, ax=ax)
+    cb.set_label("ATE translation [m]")
+    ax.autoscale_view()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("Estimate coloured by translation error (top view)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return fig
+
+
+def _boxes(ax, data: list[np.ndarray], labels: list[str], color: str) -> None:
+    keep = [(d, lab) for d, lab in zip(data, labels)]
+    bp = ax.boxplot([d if len(d) else [np.nan] for d, _ in keep], tick_labels=[lab for _, lab in keep],
+                    patch_artist=True, showfliers=True, widths=0.55,
+                    flierprops={"markersize": 2, "alpha": 0.4})
+    for box in bp["boxes"]:
+        box.set_facecolor(color)
+        box.set_alpha(0.55)
+    for med in bp["medians"]:
+        med.set_color("black")
+    ax.grid(True, axis="y", alpha=0.3)
+
+
+def fig_segments(res: EvalResult) -> Figure:
+    """Box plots of the relative errors per sub-trajectory length."""
+    fig = _figure(10, 4.2)
+    a1, a2 = fig.subplots(1, 2)
+    labels = [f"{s.length_m:g}\n(n={len(s.i)})" for s in res.segments]
+    _boxes(a1, [s.trans_pct for s in res.segments], labels, EST_COLOR)
+    a1.set_ylabel("translation error [% of length]")
+    a1.set_xlabel("sub-trajectory length [m]")
+    a1.set_title("Relative translation error")
+    _boxes(a2, [s.rot_deg_per_m for s in res.segments], labels, "#9467bd")
+    a2.set_ylabel("rotation error [deg/m]")
+    a2.set_xlabel("sub-trajectory length [m]")
+    a2.set_title("Relative rotation error")
+    return fig
+
+
+def fig_rpe(res: EvalResult) -> Figure:
+    """Box plots of the RPE of each delta (translation and rotation)."""
+    fig = _figure(10, 4.2)
+    a1, a2 = fig.subplots(1, 2)
+    labels = [f"{r.spec.label}\n(n={len(r.i)})".replace(" (all pairs)", "\nall pairs") for r in res.rpe]
+    _boxes(a1, [r.trans_m for r in res.rpe], labels, EST_COLOR)
+    a1.set_ylabel("RPE translation [m]")
+    a1.set_xlabel("delta")
+    a1.set_title("Relative pose error, translation")
+    _boxes(a2, [r.rot_deg for r in res.rpe], labels, "#9467bd")
+    a2.set_ylabel("RPE rotation [deg]")
+    a2.set_xlabel("delta")
+    a2.set_title("Relative pose error, rotation")
+    return fig
+
+
+PLOT_TITLES = {
+    "trajectory": "Top and side view",
+    "error_map": "Trajectory coloured by error",
+    "ate": "Absolute error over time",
+    "xyz": "Position over time",
+    "rpy": "Orientation over time",
+    "segments": "Relative error per sub-trajectory length",
+    "rpe": "Relative pose error",
+}
+
+
+def render_all(res: EvalResult, loops: Sequence[dict] | None = None) -> dict[str, bytes]:
+    """All plots as PNG bytes, keyed by name (see ``PLOT_TITLES``)."""
+    figs = {
+        "trajectory": fig_trajectory(res, loops),
+        "error_map": fig_error_map(res),
+        "ate": fig_ate(res),
+        "xyz": fig_xyz(res),
+        "rpy": fig_rpy(res),
+        "segments": fig_segments(res),
+        "rpe": fig_rpe(res),
+    }
+    return {name: to_png(fig) for name, fig in figs.items()}

@@ -1,0 +1,195 @@
+"""Alignment and metric laws on synthetic trajectories with exact truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from vio.errors import EvalError
+from vio.eval.align import align, posyaw, umeyama
+from vio.eval.config import Alignment, DeltaUnit, EvalConfig, RpeSpec
+from vio.eval.evaluate import evaluate
+from vio.eval.metrics import rpe_pairs, stats
+from vio.eval.segments import segment_pairs, accumulated_distance
+from vio.types import Trajectory
+
+
+def _helix(n: int = 400, seed: int = 0) -> Trajectory:
+    """A 3-D wiggly helix with varying attitude, 20 Hz stamps."""
+    rng = np.random.default_rng(seed)
+    s = np.linspace(0, 4 * np.pi, n)
+    p = np.column_stack([3 * np.cos(s), 2 * np.sin(s), 0.3 * s + 0.2 * np.sin(3 * s)])
+    rv = np.column_stack([0.2 * np.sin(2 * s), 0.1 * np.cos(s), s]) + 0.01 * rng.standard_normal((n, 3))
+    t = 1_000_000_000_000 + np.arange(n, dtype=np.int64) * 50_000_000
+    return Trajectory(t, p, Rotation.from_rotvec(rv).as_matrix())
+
+
+def _noisy(traj: Trajectory, seed: int = 1, sigma: float = 0.02) -> Trajectory:
+    rng = np.random.default_rng(seed)
+    dR = Rotation.from_rotvec(0.01 * rng.standard_normal((len(traj), 3))).as_matrix()
+    return Trajectory(traj.t_ns, traj.p_W_X + sigma * rng.standard_normal(traj.p_W_X.shape), traj.R_W_X @ dR)
+
+
+def _T(rotvec, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def _cfg(a: Alignment, **kw) -> EvalConfig:
+    return EvalConfig(align=a, rpe=(RpeSpec(1, DeltaUnit.FRAMES), RpeSpec(1.0, DeltaUnit.METRES)), segments_m=(2.0,), **kw)
+
+
+def test_posyaw_aligns_a_yaw_rotated_and_translated_copy_to_zero_error():
+    gt = _helix()
+    est = gt.transformed(_T([0, 0, 1.1], [4.0, -2.0, 0.7]))
+    assert np.abs(est.p_W_X - gt.p_W_X).max() > 1.0
+    res = evaluate(gt, est, _cfg(Alignment.POSYAW))
+    assert res.ate_stats()["max"] < 1e-9
+    assert res.ate_rot_stats()["max"] < 1e-6
+    assert res.alignment.yaw_deg() == pytest.approx(-np.degrees(1.1), abs=1e-9)
+
+
+def test_posyaw_does_not_remove_a_roll_rotation():
+    gt = _helix()
+    est = gt.transformed(_T([0.2, 0, 0], [1.0, 0.0, 0.0]))
+    res = evaluate(gt, est, _cfg(Alignment.POSYAW))
+    assert res.ate_stats()["rmse"] > 0.1
+    assert res.ate_rot_stats()["min"] > 5.0  # the 11.5 deg roll stays
+    se3 = evaluate(gt, est, _cfg(Alignment.SE3))
+    assert se3.ate_stats()["max"] < 1e-9
+
+
+def test_posyaw_single_pose_uses_that_poses_yaw():
+    gt = _helix()
+    est = gt.transformed(_T([0, 0, -0.4], [1.0, 2.0, 3.0]))
+    a = align(gt, est, Alignment.POSYAW, n=1)
+    assert a.n_used == 1
+    np.testing.assert_allclose(a.apply(est).p_W_X, gt.p_W_X, atol=1e-9)
+
+
+def test_posyaw_closed_form_is_the_least_squares_yaw():
+    rng = np.random.default_rng(3)
+    pe = rng.standard_normal((50, 3))
+    pg = pe @ Rotation.from_rotvec([0, 0, 0.7]).as_matrix().T + rng.standard_normal((50, 3)) * 0.3
+    R, t = posyaw(pe, pg)
+
+    def cost(th):
+        Rz = Rotation.from_rotvec([0, 0, th]).as_matrix()
+        return np.sum((pe @ Rz.T + (pg.mean(0) - Rz @ pe.mean(0)) - pg) ** 2)
+
+    th = np.arctan2(R[1, 0], R[0, 0])
+    grid = np.linspace(-np.pi, np.pi, 20001)
+    assert cost(th) <= min(cost(g) for g in grid) + 1e-9
+
+
+@pytest.mark.parametrize(
+    "method, transform, scale",
+    [
+        (Alignment.SE3, _T([0.3, -0.5, 2.0], [5, 1, -2]), 1.0),
+        (Alignment.SIM3, _T([-0.7, 0.2, 0.4], [-3, 2, 8]), 2.5),
+        (Alignment.POSYAW, _T([0, 0, -2.2], [1, -7, 3]), 1.0),
+    ],
+)
+def test_ate_is_invariant_to_a_transform_of_the_estimate_under_the_matching_alignment(method, transform, scale):
+    gt = _helix()
+    est = _noisy(gt)
+    moved = est.transformed(transform, scale)
+    assert np.abs(moved.p_W_X - est.p_W_X).max() > 1.0
+    a, b = evaluate(gt, est, _cfg(method)), evaluate(gt, moved, _cfg(method))
+    for k in ("rmse", "mean", "max"):
+        assert b.ate_stats()[k] == pytest.approx(a.ate_stats()[k], rel=1e-9)
+        assert b.ate_rot_stats()[k] == pytest.approx(a.ate_rot_stats()[k], rel=1e-7)
+
+
+def test_rpe_is_invariant_to_a_global_se3_without_alignment():
+    gt = _helix()
+    est = _noisy(gt)
+    moved = est.transformed(_T([1.0, 2.0, -0.5], [10, -20, 5]))
+    assert np.abs(moved.p_W_X - est.p_W_X).max() > 1.0
+    a, b = evaluate(gt, est, _cfg(Alignment.NONE)), evaluate(gt, moved, _cfg(Alignment.NONE))
+    assert b.ate_stats()["rmse"] > 10 * a.ate_stats()["rmse"]  # ATE does change
+    for ra, rb in zip(a.rpe, b.rpe):
+        np.testing.assert_allclose(rb.trans_m, ra.trans_m, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(rb.rot_deg, ra.rot_deg, rtol=1e-7, atol=1e-9)
+
+
+def test_sim3_recovers_the_scale_of_a_scaled_estimate():
+    gt = _helix()
+    est = gt.transformed(_T([0.1, 0.2, 0.3], [1, 1, 1]), 0.5)
+    res = evaluate(gt, est, _cfg(Alignment.SIM3))
+    assert res.alignment.scale == pytest.approx(2.0, rel=1e-12)
+    assert res.ate_stats()["max"] < 1e-9
+
+
+def test_align_first_s_uses_only_the_first_seconds():
+    gt = _helix()
+    est = gt.transformed(_T([0, 0, 0.5], [1, 2, 3]))
+    # add drift after 5 s: alignment on the first 5 s keeps the start error-free
+    drift = np.clip((est.t_ns - est.t_ns[0]) * 1e-9 - 5.0, 0, None)[:, None] * np.array([0.1, 0, 0])
+    est = Trajectory(est.t_ns, est.p_W_X + drift, est.R_W_X)
+    res = evaluate(gt, est, _cfg(Alignment.POSYAW, align_first_s=5.0))
+    assert res.alignment.n_used == 101
+    assert res.ate_trans_m[:100].max() < 1e-9
+    assert res.ate_trans_m[-1] > 1.0
+
+
+def test_umeyama_refuses_collinear_points():
+    x = np.column_stack([np.arange(10.0), np.zeros(10), np.zeros(10)])
+    with pytest.raises(EvalError, match="degenerate"):
+        umeyama(x, x)
+
+
+def test_stats_of_no_errors_is_none_never_nan():
+    assert stats(np.zeros(0)) is None
+    s = stats(np.array([3.0, 4.0]))
+    assert s["rmse"] == pytest.approx(np.sqrt(12.5)) and s["std"] == pytest.approx(0.5)
+
+
+def test_rpe_seconds_pairs_are_one_second_apart():
+    gt = _helix()
+    i, j = rpe_pairs(gt, RpeSpec(1.0, DeltaUnit.SECONDS))
+    assert len(i) > 10 and np.all((gt.t_ns[j] - gt.t_ns[i]) == 1_000_000_000)
+    i, j = rpe_pairs(gt, RpeSpec(1.0, DeltaUnit.SECONDS, all_pairs=True))
+    dt = (gt.t_ns[j] - gt.t_ns[i]) * 1e-9
+    assert np.all(j[: len(gt) - 20] - i[: len(gt) - 20] == 20)  # the exact 1 s partner where one exists
+    assert np.all(np.abs(dt - 1.0) <= 0.1 + 1e-9)  # else the closest within rel_delta_tol (evo semantics)
+
+
+def test_segment_pairs_pick_the_closest_travelled_distance_within_tolerance():
+    d = np.array([0.0, 1.0, 2.0, 2.0, 3.0, 5.0, 9.0])
+    i, j = segment_pairs(d, 2.0, 0.4)
+    assert list(zip(i.tolist(), j.tolist())) == [(0, 2), (1, 4), (4, 5)]
+    assert accumulated_distance(np.array([[0, 0, 0], [3, 4, 0.0]])).tolist() == [0.0, 5.0]
+
+
+def test_segments_of_a_perfect_estimate_have_zero_error_and_a_drifting_one_does_not():
+    gt = _helix()
+    res = evaluate(gt, gt, _cfg(Alignment.SE3))
+    assert len(res.segments[0].i) > 100 and res.segments[0].trans_m.max() < 1e-9
+    est = gt.transformed(np.eye(4), 1.02)  # 2 % scale error: ~2 % drift per segment
+    res = evaluate(gt, est, _cfg(Alignment.NONE))
+    assert np.median(res.segments[0].trans_pct) == pytest.approx(2.0, rel=0.1)
+
+
+def test_a_180_degree_body_rotation_warns_of_a_frame_mix_up(caplog):
+    gt = _helix()
+    flip = np.eye(4)
+    flip[:3, :3] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
+    est = gt.with_frame(flip, "B")
+    res = evaluate(gt, est, _cfg(Alignment.SE3))
+    assert any("frame or quaternion-order mix-up" in w for w in res.warnings)
+    assert not evaluate(gt, gt, _cfg(Alignment.SE3)).warnings
+
+
+def test_a_low_match_ratio_warns_with_what_to_try():
+    gt = _helix()
+    t = gt.t_ns.copy()
+    t[160:] += 25_000_000  # 60 % of the estimate falls between ground-truth stamps
+    est = Trajectory(t, gt.p_W_X, gt.R_W_X)
+    res = evaluate(gt, est, _cfg(Alignment.SE3))
+    assert res.association.pairs == 160
+    assert any("matched within" in w and "--t-offset" in w for w in res.warnings)
+    assert not evaluate(gt, gt, _cfg(Alignment.SE3)).warnings
