@@ -1,0 +1,168 @@
+"""Frontend parameters (one frozen dataclass, EuRoC defaults).
+
+Units are in the names: ``_px`` pixels of the *rectified* images, ``_m`` metres,
+``_s`` seconds. Modes are enums. :func:`vio.configtools.from_mapping` fills it
+from YAML; ``FrontendConfig.validated()`` checks ranges (raises ConfigError).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+from vio.errors import ConfigError
+
+
+class Detector(enum.Enum):
+    """Corner detector used for (re-)detection."""
+
+    SHI_TOMASI = "shi_tomasi"  # cv2.goodFeaturesToTrack (min-eigenvalue score)
+    FAST = "fast"  # cv2.FastFeatureDetector + per-cell best response
+
+
+class OutlierRejection(enum.Enum):
+    """Geometric check of the temporal (previous -> current) tracks."""
+
+    NONE = "none"
+    FUNDAMENTAL = "fundamental"  # cv2.findFundamentalMat RANSAC on rectified pixels (8-point)
+    ROTATION_2PT = "rotation_2pt"  # 2-point RANSAC on the translation, rotation known from the gyro
+    PNP = "pnp"  # cv2.solvePnPRansac on the previous frame's stereo-triangulated points
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    """Parameters of :class:`vio.frontend.tracker.StereoTracker`.
+
+    Attributes (rectified-image pixels unless stated):
+        detector: corner detector for new features.
+        grid_cols, grid_rows: bucketing grid over the image.
+        max_features: target number of tracks; each cell holds at most
+            ``ceil(max_features / (grid_cols * grid_rows))`` of them.
+        min_distance_px: no new corner closer than this to any track or other new corner.
+        quality_level: Shi-Tomasi relative quality threshold.
+        fast_threshold: FAST intensity threshold [grey levels].
+        border_px: corners are not detected this close to the image border.
+        redetect_fraction: re-detect when fewer than ``redetect_fraction * max_features`` tracks remain and
+            either fewer than ``min_tracks_ok`` remain, the count fell below ``redetect_fraction`` of the
+            count after the last detection, or ``redetect_interval`` frames have passed (so a poor image
+            is not re-scanned every frame).
+        redetect_interval: see above [frames].
+        max_track_age: a track older than this many frames is ended (its landmark gets a fresh id).
+        klt_window_px: KLT window side (odd).
+        klt_levels: pyramid levels above the base image (3 -> 4 images).
+        klt_backward_levels: pyramid levels of the backward (forward-backward check) pass when a gyro
+            prediction seeds it (it then starts about as close to its answer as the forward pass did).
+        klt_max_iterations, klt_epsilon: KLT termination criteria.
+        fb_max_error_px: forward-backward (cur -> prev) round-trip error limit.
+        stereo_window_px: KLT window side of the stereo match (odd; smaller than the temporal one: same
+            exposure instant, no motion blur difference, and it halves the cost).
+        stereo_on_keyframes_only: match stereo on the frontend's keyframes only (saves ~40 % of the
+            frontend time); non-keyframes then carry NaN right pixels and PnP uses the last keyframe's
+            stereo points. Off by default: the backend also makes keyframes of its own (its time-gap
+            rule, the initialisation frame), and those need stereo.
+        stereo_skip_after_failures: on non-keyframes, a track whose last this many stereo matches failed
+            (occluded, outside the right image, ambiguous) is only retried every ``stereo_retry_interval``
+            frames; keyframes always try every track.
+        stereo_retry_interval: see above [frames].
+        stereo_prior_tolerance_px: a tracked point whose new disparity is within this of its previous
+            one skips the right -> left check.
+        stereo_max_dv_px: epipolar check |v_left - v_right| of a stereo match.
+        min_depth_m, max_depth_m: accepted stereo depth range (gives the disparity range).
+        stereo_lr_check: re-track right -> left and require a round-trip error below ``stereo_lr_max_error_px``.
+        stereo_lr_max_error_px: see above.
+        outlier_rejection: geometric RANSAC model for temporal tracks.
+        ransac_threshold_px: RANSAC inlier threshold (reprojection / epipolar distance).
+        ransac_confidence: RANSAC success probability.
+        ransac_max_iterations: RANSAC iteration cap.
+        kf_min_parallax_px: keyframe when the median rotation-compensated parallax since the last keyframe exceeds this.
+        kf_min_tracked_fraction: keyframe when fewer than this fraction of the last keyframe's tracks survive.
+        kf_max_gap_s: keyframe when this long has passed since the last keyframe.
+        kf_min_gap_frames: frames between keyframes at least (parallax/fraction rules only; the first frame and
+            tracking trouble always make a keyframe).
+        min_tracks_ok: fewer tracks -> status FEW_FEATURES (and a keyframe).
+        min_tracks_lost: fewer tracks -> status LOST.
+        gain_compensation: before KLT, map the right image (stereo) and the previous image
+            (temporal) onto the grey-level mean and std of the current left image.
+        fast_remap: convert the rectification maps to fixed point CV_16SC2 (1/32 px steps; measured slower than
+            float maps with OpenCV 5.1 on x86, so off by default).
+    """
+
+    detector: Detector = Detector.FAST
+    grid_cols: int = 8
+    grid_rows: int = 6
+    max_features: int = 240
+    min_distance_px: float = 15.0
+    quality_level: float = 0.01
+    fast_threshold: int = 10
+    border_px: int = 8
+    redetect_fraction: float = 0.9
+    redetect_interval: int = 5
+    max_track_age: int = 400
+    klt_window_px: int = 21
+    klt_levels: int = 3
+    klt_backward_levels: int = 1
+    klt_max_iterations: int = 15
+    klt_epsilon: float = 0.01
+    fb_max_error_px: float = 0.7
+    stereo_window_px: int = 15
+    stereo_on_keyframes_only: bool = False
+    stereo_skip_after_failures: int = 2
+    stereo_retry_interval: int = 5
+    stereo_prior_tolerance_px: float = 1.0
+    stereo_max_dv_px: float = 1.5
+    min_depth_m: float = 0.3
+    max_depth_m: float = 20.0
+    stereo_lr_check: bool = True
+    stereo_lr_max_error_px: float = 1.0
+    outlier_rejection: OutlierRejection = OutlierRejection.PNP
+    ransac_threshold_px: float = 1.5
+    ransac_confidence: float = 0.999
+    ransac_max_iterations: int = 200
+    kf_min_parallax_px: float = 15.0
+    kf_min_tracked_fraction: float = 0.6
+    kf_max_gap_s: float = 0.5
+    kf_min_gap_frames: int = 1
+    min_tracks_ok: int = 40
+    min_tracks_lost: int = 10
+    gain_compensation: bool = True
+    fast_remap: bool = False
+
+    def validated(self) -> "FrontendConfig":
+        """Return self after range checks (ConfigError naming the key otherwise)."""
+        positive_ints = ("grid_cols", "grid_rows", "max_features", "max_track_age", "klt_max_iterations",
+                         "ransac_max_iterations", "klt_window_px", "redetect_interval", "stereo_window_px",
+                         "stereo_retry_interval")
+        for name in positive_ints:
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"frontend.{name}: must be positive, got {getattr(self, name)}")
+        positive_floats = ("min_distance_px", "quality_level", "fb_max_error_px", "stereo_max_dv_px",
+                           "min_depth_m", "stereo_lr_max_error_px", "stereo_prior_tolerance_px",
+                           "ransac_threshold_px", "klt_epsilon", "kf_max_gap_s")
+        for name in positive_floats:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"frontend.{name}: must be > 0, got {getattr(self, name)}")
+        for name in ("klt_window_px", "stereo_window_px"):
+            if getattr(self, name) % 2 == 0 or getattr(self, name) < 3:
+                raise ConfigError(f"frontend.{name}: must be odd and >= 3, got {getattr(self, name)}")
+        if self.klt_levels < 0 or self.klt_backward_levels < 0:
+            raise ConfigError(f"frontend.klt_levels, klt_backward_levels: must be >= 0, got "
+                              f"{self.klt_levels}, {self.klt_backward_levels}")
+        if not self.max_depth_m > self.min_depth_m:
+            raise ConfigError(
+                f"frontend.max_depth_m: must exceed min_depth_m ({self.min_depth_m}), got {self.max_depth_m}")
+        for name in ("redetect_fraction", "kf_min_tracked_fraction", "ransac_confidence"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"frontend.{name}: must be in [0, 1], got {getattr(self, name)}")
+        if self.min_tracks_lost > self.min_tracks_ok:
+            raise ConfigError("frontend.min_tracks_lost: must not exceed min_tracks_ok")
+        if self.border_px < 0 or self.kf_min_gap_frames < 0 or self.stereo_skip_after_failures < 0:
+            raise ConfigError("frontend: border_px, kf_min_gap_frames, stereo_skip_after_failures must be >= 0")
+        if self.fast_threshold <= 0:
+            raise ConfigError(f"frontend.fast_threshold: must be positive, got {self.fast_threshold}")
+        return self
+
+    @property
+    def max_per_cell(self) -> int:
+        """Most tracks one grid cell may hold."""
+        cells = self.grid_cols * self.grid_rows
+        return -(-self.max_features // cells)

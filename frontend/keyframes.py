@@ -1,0 +1,103 @@
+"""Keyframe selection: rotation-compensated parallax, tracked fraction and time gap."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from vio.frontend.config import FrontendConfig
+from vio.frontend.outliers import apply_homography, rotation_homography
+
+
+class KeyframeReason(enum.Enum):
+    """Why a frame became a keyframe (``NONE``: it did not)."""
+
+    NONE = "none"
+    FIRST = "first"
+    PARALLAX = "parallax"
+    TRACKED_FRACTION = "tracked_fraction"
+    TIME_GAP = "time_gap"
+    FEW_TRACKS = "few_tracks"
+
+
+@dataclass(frozen=True)
+class KeyframeDecision:
+    """Outcome of :meth:`KeyframeSelector.decide`.
+
+    Attributes:
+        reason: the rule that fired, ``NONE`` for a non-keyframe.
+        parallax_px: median rotation-compensated displacement since the last keyframe [px].
+        tracked_fraction: share of the last keyframe's tracks still alive.
+    """
+
+    reason: KeyframeReason
+    parallax_px: float
+    tracked_fraction: float
+
+    @property
+    def is_keyframe(self) -> bool:
+        return self.reason is not KeyframeReason.NONE
+
+
+class KeyframeSelector:
+    """Decides per frame whether the backend should create a state.
+
+    It keeps the last keyframe's track ids and rectified left pixels and the
+    rotation accumulated since then (rectified left camera), so the parallax is
+    measured after removing the rotation: ``|uv - K R_cur_kf K^-1 uv_kf|``.
+    """
+
+    def __init__(self, cfg: FrontendConfig, K: np.ndarray) -> None:
+        self.cfg = cfg
+        self.K = np.asarray(K, dtype=np.float64)
+        self._kf_ids: np.ndarray | None = None
+        self._kf_uv = np.zeros((0, 2))
+        self._kf_t_ns = 0
+        self._R_cur_kf = np.eye(3)
+        self._frames_since = 0
+
+    def decide(self, t_ns: int, track_ids: np.ndarray, uv: np.ndarray, R_cur_prev: np.ndarray | None,
+               few_tracks: bool) -> KeyframeDecision:
+        """Decide for the current frame and, if it is a keyframe, make it the reference.
+
+        Args:
+            t_ns: frame timestamp [ns].
+            track_ids: (N,) int64 current track ids.
+            uv: (N, 2) current rectified left pixels [px].
+            R_cur_prev: (3, 3) rotation previous -> current rectified left camera, or None (identity assumed).
+            few_tracks: tracking is weak (forces a keyframe).
+        """
+        if R_cur_prev is not None:
+            self._R_cur_kf = np.asarray(R_cur_prev, np.float64) @ self._R_cur_kf
+        self._frames_since += 1
+        parallax, fraction = 0.0, 1.0
+        if self._kf_ids is None:
+            reason = KeyframeReason.FIRST
+        else:
+            common, i_kf, i_cur = np.intersect1d(self._kf_ids, track_ids, assume_unique=True, return_indices=True)
+            fraction = len(common) / max(len(self._kf_ids), 1)
+            if len(common):
+                pred = apply_homography(rotation_homography(self.K, self._R_cur_kf), self._kf_uv[i_kf])
+                parallax = float(np.median(np.linalg.norm(np.asarray(uv, np.float64)[i_cur] - pred, axis=1)))
+            gap_s = (t_ns - self._kf_t_ns) * 1e-9
+            if few_tracks:
+                reason = KeyframeReason.FEW_TRACKS
+            elif gap_s >= self.cfg.kf_max_gap_s - 1e-6:
+                reason = KeyframeReason.TIME_GAP
+            elif self._frames_since < self.cfg.kf_min_gap_frames:
+                reason = KeyframeReason.NONE
+            elif parallax > self.cfg.kf_min_parallax_px:
+                reason = KeyframeReason.PARALLAX
+            elif fraction < self.cfg.kf_min_tracked_fraction:
+                reason = KeyframeReason.TRACKED_FRACTION
+            else:
+                reason = KeyframeReason.NONE
+        if reason is not KeyframeReason.NONE:
+            self._kf_ids = np.asarray(track_ids, np.int64).copy()
+            self._kf_uv = np.asarray(uv, np.float64).copy()
+            self._kf_t_ns = int(t_ns)
+            self._R_cur_kf = np.eye(3)
+            self._frames_since = 0
+        return KeyframeDecision(reason, parallax, fraction)

@@ -1,0 +1,137 @@
+"""Pyramidal Lucas-Kanade tracking: temporal (with forward-backward check) and left -> right stereo.
+
+OpenCV's Python binding does not accept precomputed pyramids (``buildOpticalFlowPyramid``
+output) in ``calcOpticalFlowPyrLK``, so every call builds its own from the images.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from vio.frontend.config import FrontendConfig
+
+Image = np.ndarray  # (H, W) uint8
+
+
+def _lk(img_a: Image, img_b: Image, pts_a: np.ndarray, guess_b: np.ndarray, cfg: FrontendConfig,
+        window_px: int | None = None, levels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    side = window_px or cfg.klt_window_px
+    win = (side, side)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_max_iterations, cfg.klt_epsilon)
+    p_b, status, _ = cv2.calcOpticalFlowPyrLK(
+        img_a, img_b, pts_a.reshape(-1, 1, 2), guess_b.reshape(-1, 1, 2).copy(), winSize=win,
+        maxLevel=cfg.klt_levels if levels is None else levels, criteria=criteria,
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
+    return p_b.reshape(-1, 2), status.reshape(-1).astype(bool)
+
+
+def match_brightness(image: np.ndarray, reference_mean_std: tuple[float, float]) -> np.ndarray:
+    """Affine grey-level map of a (H, W) uint8 image onto a reference (mean, std) [grey levels].
+
+    KLT has no gain/bias term; the EuRoC cameras differ by ~15 grey levels between left and
+    right and change exposure over time, which alone loses a third of the stereo matches.
+    """
+    mean, std = mean_std(image)
+    gain = reference_mean_std[1] / max(std, 1e-6)
+    bias = reference_mean_std[0] - gain * mean
+    lut = np.clip(np.arange(256) * gain + bias + 0.5, 0, 255).astype(np.uint8)
+    return cv2.LUT(image, lut)
+
+
+def mean_std(image: np.ndarray) -> tuple[float, float]:
+    """(mean, standard deviation) of a (H, W) uint8 image [grey levels]."""
+    m, s = cv2.meanStdDev(image)
+    return float(m[0, 0]), float(s[0, 0])
+
+
+def _inside(uv: np.ndarray, width: int, height: int, margin: float = 1.0) -> np.ndarray:
+    return ((uv[:, 0] >= margin) & (uv[:, 0] <= width - 1 - margin)
+            & (uv[:, 1] >= margin) & (uv[:, 1] <= height - 1 - margin))
+
+
+def track_temporal(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_guess: np.ndarray,
+                   cfg: FrontendConfig, size_wh: tuple[int, int], predicted: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Track points from the previous to the current (rectified left) image.
+
+    Args:
+        img_prev, img_cur: previous and current (H, W) uint8 images.
+        uv_prev: (N, 2) float32 positions in the previous image [px].
+        uv_guess: (N, 2) float32 predicted positions in the current image [px]
+            (e.g. from the gyro rotation; ``uv_prev`` when unknown).
+        cfg: frontend parameters (window, levels, ``fb_max_error_px``).
+        size_wh: (width, height) of the images [px].
+        predicted: ``uv_guess`` is a motion prediction (gyro); the backward pass then starts at
+            the mirrored prediction, which is as close to its answer as the forward start was,
+            and runs on ``cfg.klt_backward_levels`` pyramid levels only (cheaper).
+    Returns:
+        ((N, 2) float32 current positions [px], (N,) bool: tracked and passed the
+        forward-backward check ``|back(forward(p)) - p| < fb_max_error_px``).
+    """
+    n = len(uv_prev)
+    if n == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    uv_prev = np.ascontiguousarray(uv_prev, dtype=np.float32)
+    uv_guess = np.asarray(uv_guess, np.float32)
+    uv_cur, ok = _lk(img_prev, img_cur, uv_prev, uv_guess, cfg)
+    # the backward pass starts at the mirrored prediction, not at the answer, so a wrong
+    # forward match cannot simply slide back onto uv_prev
+    levels = min(cfg.klt_backward_levels, cfg.klt_levels) if predicted else cfg.klt_levels
+    uv_back, ok_back = _lk(img_cur, img_prev, uv_cur, uv_cur - (uv_guess - uv_prev), cfg, levels=levels)
+    fb = np.linalg.norm(uv_back - uv_prev, axis=1)
+    ok &= ok_back & (fb < cfg.fb_max_error_px) & _inside(uv_cur, *size_wh)
+    return uv_cur, ok
+
+
+def disparity_range_px(fx: float, baseline_m: float, cfg: FrontendConfig) -> tuple[float, float]:
+    """(min, max) accepted disparity [px] from ``cfg.max_depth_m`` and ``cfg.min_depth_m``."""
+    return fx * baseline_m / cfg.max_depth_m, fx * baseline_m / cfg.min_depth_m
+
+
+def match_stereo(img_left: Image, img_right: Image, uv_left: np.ndarray, disparity_guess: np.ndarray,
+                 disparity_range: tuple[float, float], cfg: FrontendConfig, size_wh: tuple[int, int],
+                 prior_known: np.ndarray | None = None) -> np.ndarray:
+    """Find left points in the rectified right image.
+
+    Args:
+        img_left, img_right: rectified (H, W) uint8 left and right images.
+        uv_left: (N, 2) float32 left positions [px].
+        disparity_guess: (N,) initial disparity guesses [px] (the search starts at
+            ``(u - d, v)``, the same row).
+        disparity_range: (min, max) accepted disparity [px].
+        cfg: frontend parameters (``stereo_max_dv_px``, the left-right check).
+        size_wh: (width, height) [px].
+        prior_known: optional (N,) bool, the guess is a previously measured disparity; such
+            matches that land within ``stereo_prior_tolerance_px`` of it skip the right -> left check.
+    Returns:
+        (N, 2) right positions [px], NaN where no match passed the epipolar
+        (|dv| < stereo_max_dv_px), disparity and optional right -> left checks.
+        The window is ``cfg.stereo_window_px``.
+    """
+    n = len(uv_left)
+    out = np.full((n, 2), np.nan)
+    if n == 0:
+        return out
+    uv_left = np.ascontiguousarray(uv_left, dtype=np.float32)
+    guess = uv_left.copy()
+    guess[:, 0] -= np.asarray(disparity_guess, np.float32)
+    win = cfg.stereo_window_px
+    uv_right, ok = _lk(img_left, img_right, uv_left, guess, cfg, win)
+    d = uv_left[:, 0] - uv_right[:, 0]
+    ok &= (np.abs(uv_left[:, 1] - uv_right[:, 1]) < cfg.stereo_max_dv_px)
+    ok &= (d >= disparity_range[0]) & (d <= disparity_range[1]) & _inside(uv_right, *size_wh)
+    check = ok.copy()
+    if prior_known is not None:
+        same = np.abs(d - np.asarray(disparity_guess)) < cfg.stereo_prior_tolerance_px
+        check &= ~(np.asarray(prior_known, bool) & same)
+    if cfg.stereo_lr_check and check.any():
+        idx = np.flatnonzero(check)
+        start = uv_right[idx].copy()  # mirrored guess: the same disparity back
+        start[:, 0] += np.asarray(disparity_guess, np.float32)[idx]
+        back, ok_back = _lk(img_right, img_left, uv_right[idx], start, cfg, win)
+        err = np.linalg.norm(back - uv_left[idx], axis=1)
+        ok[idx] = ok_back & (err < cfg.stereo_lr_max_error_px)
+    out[ok] = uv_right[ok]
+    return out
