@@ -223,6 +223,11 @@ class Smoother:
     def initialised(self) -> bool:
         return self._init_state is not None
 
+    @property
+    def bias_gyro(self) -> np.ndarray:
+        """(3,) latest gyroscope bias estimate [rad/s] (zero before initialisation)."""
+        return np.asarray(self._kfs[-1].bias.gyroscope()) if self._kfs else np.zeros(3)
+
     def add_imu(self, batch: ImuBatch) -> None:
         """Add IMU samples (body frame) covering the interval since the previous frame."""
         if len(batch) == 0:

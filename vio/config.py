@@ -15,9 +15,11 @@ from pathlib import Path
 import yaml
 
 from vio.backend.config import BackendConfig
+from vio.backend.posegraph import PoseGraphConfig
 from vio.configtools import from_mapping, to_mapping
 from vio.errors import ConfigError
 from vio.frontend.config import FrontendConfig
+from vio.frontend.loop import LoopConfig
 
 
 @dataclass(frozen=True)
@@ -27,12 +29,18 @@ class VioConfig:
     Attributes:
         frontend: OpenCV tracking parameters.
         backend: GTSAM smoother parameters (calibration itself comes from the dataset).
+        loop: loop-closure detection and verification (``vio.frontend.loop``).
+        posegraph: global pose graph optimised when a loop is accepted (``vio.backend.posegraph``).
         seed: seed of every random stream (RANSAC is seeded through OpenCV's RNG).
+        threads: OpenCV worker threads (1: deterministic, one-core timings).
     """
 
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    posegraph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     seed: int = 0
+    threads: int = 1
 
 
 def load_config(path: str | Path | None) -> VioConfig:
@@ -56,7 +64,7 @@ def load_config(path: str | Path | None) -> VioConfig:
         cfg = from_mapping(VioConfig, data)
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from err
-    for part in (cfg.frontend, cfg.backend):
+    for part in (cfg.frontend, cfg.backend, cfg.loop, cfg.posegraph):
         validated = getattr(part, "validated", None)
         if validated is not None:
             try:

@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Protocol
 
+import cv2
 import numpy as np
 
 from vio.backend.smoother import FrameEstimate, Smoother
@@ -24,6 +25,7 @@ from vio.config import VioConfig
 from vio.errors import InitError
 from vio.frontend.tracker import StereoTracker
 from vio.geometry import integrate_gyro
+from vio.loopclosure import LoopClosure
 from vio.types import ImuBatch, ImuNoise, RunResult, StereoFrame, StereoRig, Trajectory
 
 
@@ -64,12 +66,15 @@ class Pipeline:
     ) -> RunResult:
         """Estimate body poses T_W_B for the frames of ``seq`` in [start_s, start_s + seconds]."""
         cfg = self.config
+        cv2.setNumThreads(cfg.threads)
+        cv2.setRNGSeed(cfg.seed)
         tracker = StereoTracker(seq.rig, cfg.frontend)
         smoother = Smoother(tracker.camera, seq.imu_noise, cfg.backend)
+        loop = LoopClosure(tracker.camera, cfg.loop, cfg.posegraph, cfg.seed) if cfg.loop.enabled else None
         total = len(seq.index_range(start_s, seconds))
         online_t: list[int] = []
         online_T: list[np.ndarray] = []
-        ms = {"decode": 0.0, "frontend": 0.0, "backend": 0.0}
+        ms = {"decode": 0.0, "frontend": 0.0, "backend": 0.0, "loop": 0.0}
         tracks_per_frame: list[int] = []
         wall0 = time.perf_counter()
         frames = seq.frames_with_imu(start_s, seconds)
@@ -80,7 +85,7 @@ class Pipeline:
             R_Bprev_Bcur = None
             if imu is not None:
                 smoother.add_imu(imu)
-                R_Bprev_Bcur = integrate_gyro(imu)
+                R_Bprev_Bcur = integrate_gyro(imu, smoother.bias_gyro)
             obs = tracker.track(frame, R_Bprev_Bcur)
             t_tracked = time.perf_counter()
             estimate = smoother.add_frame(obs)
@@ -89,9 +94,13 @@ class Pipeline:
             ms["frontend"] += (t_tracked - t_decoded) * 1e3
             ms["backend"] += (t_done - t_tracked) * 1e3
             tracks_per_frame.append(len(obs))
+            if (loop is not None and estimate is not None and estimate.is_keyframe
+                    and estimate.kf_index is not None and tracker.last_rectified is not None):
+                loop.on_keyframe(estimate.kf_index, estimate.t_ns, *tracker.last_rectified, smoother.keyframes)
+                ms["loop"] += (time.perf_counter() - t_done) * 1e3
             if estimate is not None:
                 online_t.append(estimate.t_ns)
-                online_T.append(estimate.T_W_B)
+                online_T.append(estimate.T_W_B if loop is None else loop.to_map(estimate.T_W_B))
             if progress is not None:
                 progress(Progress(done, total, estimate, len(obs)))
         wall_s = time.perf_counter() - wall0
@@ -100,7 +109,13 @@ class Pipeline:
         if not smoother.initialised:
             reason = backend_stats.get("init_wait_reason") or "no reason recorded"
             raise InitError(f"the sequence ended before the estimator initialised ({reason})")
-        trajectory = smoother.trajectory()
+        trajectory_odom = smoother.trajectory()
+        keyframes = smoother.keyframes()
+        trajectory = trajectory_odom
+        if loop is not None:
+            trajectory, keyframes = loop.finish(keyframes, trajectory_odom)
+        loop_stats = loop.stats() if loop is not None else {
+            "loop_closures": [], "loop_closures_accepted": 0, "loop_candidates": 0, "loop_rejected": 0}
         online = (
             Trajectory.from_matrices(np.asarray(online_t, np.int64), np.stack(online_T))
             if online_t else Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
@@ -120,14 +135,15 @@ class Pipeline:
             "peak_rss_mb": peak_rss_mb(),
             "frontend": tracker.stats(),
             "backend": backend_stats,
-        }
+        } | loop_stats
         return RunResult(
             trajectory=trajectory,
             trajectory_online=online,
-            keyframes=smoother.keyframes(),
+            keyframes=keyframes,
             landmarks_W=smoother.landmarks(),
-            loops=[],
+            loops=[] if loop is None else list(loop.loops),
             stats=stats,
+            trajectory_odom=trajectory_odom,
         )
 
 

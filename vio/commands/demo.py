@@ -32,11 +32,10 @@ def synth_cached(seconds: float, seed: int, refresh: bool = False, loop: bool = 
     """Path of a generated sequence, rendering it only if it is not cached yet."""
     from tqdm import tqdm
 
-    from vio import __version__
-    from vio.datasets.synthetic import SynthConfig, generate
+    from vio.datasets.synthetic import GENERATOR_VERSION, SynthConfig, generate
 
     kind = "semireal" if trajectory_tum is not None else ("loop" if loop else "synth")
-    folder = cache_dir() / f"{kind}-{seconds:g}s-seed{seed}-v{__version__}"
+    folder = cache_dir() / f"{kind}-{seconds:g}s-seed{seed}-gen{GENERATOR_VERSION}"
     if (folder / "mav0" / "cam0" / "data.csv").is_file() and not refresh:
         print(f"using cached sequence {folder}")
         return folder
