@@ -58,6 +58,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from vio.errors import EstimatorError, InitError
+from vio.stats import summarize
 from vio.types import FrameObservations, ImuBatch, ImuNoise, KeyframeState, RectifiedStereoCamera, Trajectory
 from vio.warnings import warn
 
@@ -322,12 +323,6 @@ class Smoother:
     def stats(self) -> dict:
         """JSON-serialisable statistics: resets, update times [ms] (wall and process CPU, per keyframe),
         add_frame wall time per frame [ms], landmark and window sizes, zero-velocity updates."""
-        def summary(v: list[float]) -> dict:
-            if not v:
-                return {"count": 0}
-            a = np.asarray(v)
-            return {"count": int(len(a)), "mean": float(a.mean()), "median": float(np.median(a)),
-                    "p95": float(np.percentile(a, 95)), "max": float(a.max()), "total": float(a.sum())}
         return {
             "initialised": self.initialised,
             "init_wait_reason": None if self.initialised else self._wait_reason,
@@ -341,9 +336,9 @@ class Smoother:
             "landmarks_in_window": self._landmarks_in_window(),
             "window_keys_last": self._window_sizes[-1] if self._window_sizes else 0,
             "window_keys_max": max(self._window_sizes) if self._window_sizes else 0,
-            "update_ms": summary(self._update_ms),
-            "update_cpu_ms": summary(self._update_cpu_ms),
-            "frame_ms": summary(self._frame_ms),
+            "update_ms": summarize(self._update_ms),
+            "update_cpu_ms": summarize(self._update_cpu_ms),
+            "frame_ms": summarize(self._frame_ms),
         }
 
     def window_size(self) -> int:

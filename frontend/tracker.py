@@ -28,6 +28,7 @@ from vio.frontend.klt import disparity_range_px, match_brightness, match_stereo,
 from vio.frontend.outliers import (apply_homography, check_with_pose, reject_fundamental, reject_pnp,
                                    reject_rotation_2pt, rotation_homography)
 from vio.frontend.rectify import Rectifier
+from vio.stats import summarize
 from vio.types import (FrameObservations, RectifiedStereoCamera, StereoFrame, StereoRectification, StereoRig,
                        TrackingStatus)
 
@@ -285,12 +286,6 @@ class StereoTracker:
         """JSON-serialisable statistics: counts per frame and milliseconds per stage."""
         frames = len(self._n_tracks)
 
-        def summary(values: list[float]) -> dict:
-            if not values:
-                return {"mean": None, "median": None, "p95": None, "max": None}
-            a = np.asarray(values)
-            return {"mean": float(a.mean()), "median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
-                    "max": float(a.max())}
 
         return {
             "frames": frames,
@@ -300,5 +295,5 @@ class StereoTracker:
             "new_features_per_frame": list(self._n_new),
             "rejected_per_frame": list(self._n_rejected),
             "status_counts": dict(self._status_counts),
-            "ms_per_stage": {k: summary(self._ms.get(k, [])) for k in STAGES},
+            "ms_per_stage": {k: summarize(self._ms.get(k, [])) for k in STAGES},
         }

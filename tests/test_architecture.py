@@ -14,7 +14,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-KERNEL = {"vio.types", "vio.errors", "vio.configtools", "vio.fsutil", "vio.warnings", "vio.trajectory", "vio.geometry"}
+KERNEL = {"vio.types", "vio.errors", "vio.configtools", "vio.fsutil", "vio.warnings", "vio.trajectory", "vio.geometry", "vio.stats"}
 
 # package -> (folder, forbidden import prefixes)
 RULES: dict[str, tuple[str, tuple[str, ...]]] = {
