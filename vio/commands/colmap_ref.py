@@ -33,15 +33,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder (replaced atomically)")
     sel = p.add_mutually_exclusive_group()
     sel.add_argument("--every", type=int, default=None, help="use every N-th cam0 frame (default 5)")
-    sel.add_argument("--keyframes", type=Path, metavar="RUN_DIR", help="use the keyframe stamps of RUN_DIR/keyframes.txt")
+    sel.add_argument("--keyframes", type=Path, metavar="RUN_DIR",
+                     help="use the keyframe stamps of RUN_DIR/keyframes.txt")
     p.add_argument("--start", type=float, default=0.0, help="start offset from the first frame [s]")
     p.add_argument("--seconds", type=float, default=None, help="span length [s] (default: to the end)")
     p.add_argument("--matcher", choices=["sequential", "exhaustive"], default="sequential")
+    p.add_argument("--mapper", choices=["incremental", "global"], default="incremental",
+                   help="incremental SfM (default) or global SfM (GLOMAP)")
     p.add_argument("--overlap", type=int, default=10, help="sequential matching: neighbours per image")
     p.add_argument("--no-loop-detection", action="store_true", help="sequential matching without loop detection")
     p.add_argument("--stereo", action="store_true", help="add cam1 as a rig with the known extrinsics (metric scale)")
     p.add_argument("--refine-intrinsics", action="store_true", help="let BA refine focal length and distortion")
     p.add_argument("--max-features", type=int, default=4096, help="SIFT features per image")
+    p.add_argument("--sift-upsample", action="store_true",
+                   help="SIFT from an upsampled image (first octave -1: more features, ~5x slower extraction)")
     p.add_argument("--threads", type=int, default=-1, help="pycolmap threads (-1: all cores)")
     p.add_argument("--seed", type=int, default=0, help="pycolmap random seed")
     p.add_argument("--gt", type=Path, default=None, help="ground truth TUM file (body frame) overriding the dataset's")
@@ -94,8 +99,10 @@ def run(args: argparse.Namespace) -> int:
         images += [cr.RefImage(int(seq.frame_t_ns[i]), seq.image_path(1, int(i)), "cam1") for i in indices]
         cameras["cam1"] = seq.rig.right
     config = cr.ColmapConfig(
-        matcher=cr.Matcher(args.matcher), overlap=args.overlap, loop_detection=not args.no_loop_detection,
+        matcher=cr.Matcher(args.matcher), mapper=cr.Mapper(args.mapper), overlap=args.overlap,
+        loop_detection=not args.no_loop_detection,
         refine_intrinsics=args.refine_intrinsics, max_num_features=args.max_features,
+        sift_first_octave=-1 if args.sift_upsample else 0,
         num_threads=args.threads, seed=args.seed,
     )
     vio_traj = _run_trajectory(args.run, "trajectory.txt") if args.run is not None else None
@@ -127,34 +134,56 @@ def run(args: argparse.Namespace) -> int:
                   header="pycolmap reference: cam0 frame C0 in the COLMAP world (T_W_C0 = inv(cam_from_world))")
 
         rows: list[cr.Comparison] = []
+        skipped: list[str] = []
         with_scale = not ref.metric
+
+        def add(reference: Any, estimate: Any, label: str, scaled: bool, tol: int) -> None:
+            try:
+                rows.append(cr.compare(reference, estimate, label, scaled, tol))
+            except VioError as err:  # e.g. a static trajectory: report why, keep the reconstruction
+                log.warning("colmap-ref: %s", err)
+                skipped.append(str(err))
+
         if vio_traj is not None:
-            rows.append(cr.compare(vio_traj.with_frame(T_B_C0, "C0"), cam, "COLMAP vs VIO (VIO = reference)",
-                                   with_scale, _tol_ns(vio_traj)))
+            add(vio_traj.with_frame(T_B_C0, "C0"), cam, "COLMAP vs VIO (VIO = reference)", with_scale,
+                _tol_ns(vio_traj))
         if gt is not None:
             gt_c0 = gt.with_frame(T_B_C0, "C0")
-            rows.append(cr.compare(gt_c0, cam, "COLMAP vs GT", with_scale, _tol_ns(gt)))
+            add(gt_c0, cam, "COLMAP vs GT", with_scale, _tol_ns(gt))
             if ref.metric:
-                rows.append(cr.compare(gt_c0, cam, "COLMAP vs GT", True, _tol_ns(gt)))
+                add(gt_c0, cam, "COLMAP vs GT", True, _tol_ns(gt))
             if vio_traj is not None:
                 # VIO on the same (registered) timestamps, for a side-by-side comparison.
                 from vio.trajectory import associate
 
                 _, j = associate(cam, vio_traj, max_diff_ns=_tol_ns(vio_traj))
                 vio_c0 = vio_traj.subset(np.unique(j)).with_frame(T_B_C0, "C0")
-                rows.append(cr.compare(gt_c0, vio_c0, "VIO vs GT", with_scale, _tol_ns(gt)))
+                add(gt_c0, vio_c0, "VIO vs GT", with_scale, _tol_ns(gt))
                 if with_scale:
-                    rows.append(cr.compare(gt_c0, vio_c0, "VIO vs GT", False, _tol_ns(gt)))
+                    add(gt_c0, vio_c0, "VIO vs GT", False, _tol_ns(gt))
+        if skipped:
+            report["comparisons_skipped"] = skipped
+        if gt is not None:
+            from vio.trajectory import associate
+
+            i_gt, _ = associate(gt, cam, max_diff_ns=_tol_ns(gt))
+            report["gt_motion_span_m"] = cr.motion_span_m(gt.subset(i_gt).with_frame(T_B_C0, "C0"))
         if rows:
             report["comparisons"] = [r.as_dict() for r in rows]
             (tmp / "comparison.md").write_text(cr.comparison_markdown(rows), encoding="utf-8")
 
+        refined = None
         if prior_traj is not None:
-            refined = cr.refine_with_pose_priors(
-                ref.model_dir, {im.name: im.t_ns for im in images}, prior_traj, T_B_C0,
-                prior_sigma_m=args.prior_sigma, max_diff_ns=_tol_ns(prior_traj),
-                out_model_dir=tmp / "refined_model", num_threads=args.threads,
-            )
+            try:
+                refined = cr.refine_with_pose_priors(
+                    ref.model_dir, {im.name: im.t_ns for im in images}, prior_traj, T_B_C0,
+                    prior_sigma_m=args.prior_sigma, max_diff_ns=_tol_ns(prior_traj),
+                    out_model_dir=tmp / "refined_model", num_threads=args.threads,
+                )
+            except VioError as err:
+                log.warning("colmap-ref: pose-prior refinement skipped: %s", err)
+                report["refinement_skipped"] = str(err)
+        if refined is not None:
             report["refinement"] = refined.summary
             lines = ["# t_ns,shift_m,rotation_deg (pose-prior BA: refined cam0 pose vs the run's)"]
             lines += [f"{t},{s:.6f},{r:.6f}" for t, s, r in zip(refined.t_ns, refined.shift_m, refined.rotation_deg)]
@@ -207,9 +236,13 @@ def _print_summary(out: Path, report: dict[str, Any]) -> None:
         f"reprojection {report['mean_reprojection_error_px']:.3f} px, track length {report['mean_track_length']:.2f}, "
         f"{report['seconds']:.1f} s"
     )
+    unit = "m" if report["metric_scale"] else "model units"
+    print(f"  cam0 moves {report['motion_span']:.4f} {unit} from its mean position"
+          + (f" (ground truth: {report['gt_motion_span_m']:.4f} m)" if "gt_motion_span_m" in report else ""))
     for row in report.get("comparisons", []):
         print(f"  {row['label']:<34} {row['alignment']:>4}  pairs {row['pairs']:4d}  "
-              f"ATE rmse {row['ate_m']['rmse']:.4f} m  rot {row['ate_rot_deg']['rmse']:.3f} deg  scale {row['scale']:.4f}")
+              f"ATE rmse {row['ate_m']['rmse']:.4f} m  rot {row['ate_rot_deg']['rmse']:.3f} deg  "
+              f"scale {row['scale']:.4f}")
     if "refinement" in report:
         r = report["refinement"]
         print(f"  pose-prior BA moved {r['poses']} poses: shift rmse {r['shift_m']['rmse']:.4f} m "
