@@ -28,11 +28,10 @@ def cache_dir() -> Path:
 
 
 def synth_cached(seconds: float, seed: int, refresh: bool = False, loop: bool = False,
-                 trajectory_tum: Path | None = None, imu_csv: Path | None = None) -> Path:
+                 trajectory_tum: Path | None = None, imu_csv: Path | None = None, quiet: bool = False) -> Path:
     """Path of a generated sequence, rendering it only if it is not cached yet."""
-    from tqdm import tqdm
-
     from vio.datasets.synthetic import GENERATOR_VERSION, SynthConfig, generate
+    from vio.progress import progress_bar
 
     kind = "semireal" if trajectory_tum is not None else ("loop" if loop else "synth")
     folder = cache_dir() / f"{kind}-{seconds:g}s-seed{seed}-gen{GENERATOR_VERSION}"
@@ -42,7 +41,7 @@ def synth_cached(seconds: float, seed: int, refresh: bool = False, loop: bool = 
     cfg = SynthConfig(seconds=seconds, seed=seed, loop=loop,
                       trajectory_tum=None if trajectory_tum is None else str(trajectory_tum),
                       imu_csv=None if imu_csv is None else str(imu_csv))
-    with tqdm(desc=f"vio synth {folder.name}", unit="frame", leave=False) as bar:
+    with progress_bar(f"vio synth {folder.name}", quiet=quiet) as bar:
         def progress(done: int, total: int) -> None:
             bar.total = total
             bar.n = done

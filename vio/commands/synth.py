@@ -56,9 +56,9 @@ def run(args: argparse.Namespace) -> int:
         if getattr(args, "quiet", False):
             return
         if bar is None:
-            from tqdm import tqdm
+            from vio.progress import progress_bar
 
-            bar = tqdm(total=total, unit="frame", desc="vio synth", leave=False)
+            bar = progress_bar("vio synth", total=total)
         bar.update(done - bar.n)
 
     t0 = time.perf_counter()
