@@ -4,6 +4,8 @@ Layout of ``RUN_DIR``:
 
 * ``trajectory.txt``: TUM (t tx ty tz qx qy qz qw), body (= IMU) poses in the
   world frame, one per processed stereo frame, the best final estimate.
+* ``trajectory_odom.txt``: TUM, the odometry-only final estimate (before loop closure;
+  equal to ``trajectory.txt`` when no loop was closed or loop closure is off).
 * ``trajectory_online.txt``: TUM, the causal estimate as it was at each frame.
 * ``keyframes.txt``: TUM, keyframe body poses.
 * ``landmarks.ply``: ASCII PLY point cloud of the map, world frame [m].
@@ -47,6 +49,8 @@ def write_run(run_dir: Path, result: RunResult, config_yaml: str, log_text: str,
     """Write every file of a run directory into ``run_dir`` (an already-created temporary folder)."""
     header = "vio estimate: body (IMU) frame B in world W (gravity along -z)"
     write_tum(run_dir / "trajectory.txt", result.trajectory, header=header + ", final smoothed")
+    odom = result.trajectory_odom if result.trajectory_odom is not None else result.trajectory
+    write_tum(run_dir / "trajectory_odom.txt", odom, header=header + ", final smoothed odometry (no loop closure)")
     write_tum(run_dir / "trajectory_online.txt", result.trajectory_online, header=header + ", causal online")
     write_tum(run_dir / "keyframes.txt", keyframe_trajectory(result), header=header + ", keyframes")
     write_ply(run_dir / "landmarks.ply", result.landmarks_W)

@@ -578,6 +578,7 @@ class RunResult:
         landmarks_W: (M, 3) map points in the world frame [m].
         loops: accepted loop closures.
         stats: JSON-serialisable statistics.
+        trajectory_odom: odometry-only final poses (before loop closure; None: same as ``trajectory``).
     """
 
     trajectory: Trajectory
@@ -586,3 +587,4 @@ class RunResult:
     landmarks_W: np.ndarray
     loops: list[LoopConstraint] = field(default_factory=list)
     stats: dict[str, Any] = field(default_factory=dict)
+    trajectory_odom: Trajectory | None = None

@@ -1,0 +1,216 @@
+"""Global pose graph of all keyframes: VIO odometry + loop closures, robustly optimised (GTSAM).
+
+Nodes ``X(k)`` are keyframe body poses ``T_map_B``. Factors:
+
+* a tight prior on the first keyframe (the map frame is the odometry frame at the start),
+* ``BetweenFactorPose3`` between consecutive keyframes with the VIO relative pose
+  ``T_odom_Bk^-1 T_odom_Bk+1`` and a covariance that grows with the distance and the
+  rotation angle travelled (:class:`PoseGraphConfig`),
+* one ``BetweenFactorPose3(X(match), X(query), T_match_query)`` per loop closure, with
+  the loop's covariance.
+
+Outlier loops are handled by GTSAM's graduated non-convexity (``GncLMOptimizer`` with a
+truncated least squares loss; the prior and odometry factors are known inliers): a loop
+whose residual stays above the chi-square threshold of ``inlier_probability`` gets weight
+0 and does not move the trajectory. ``RobustMode.HUBER`` (a Huber kernel on the loops,
+plain Levenberg-Marquardt) and ``RobustMode.NONE`` exist for comparison.
+
+Tangent order is GTSAM's (rotation, translation), body frame.
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from vio.errors import ConfigError, EstimatorError
+from vio.types import LoopConstraint, Trajectory
+
+
+class RobustMode(enum.Enum):
+    """How loop-closure outliers are handled."""
+
+    GNC_TLS = "gnc_tls"
+    HUBER = "huber"
+    NONE = "none"
+
+
+@dataclass(frozen=True)
+class PoseGraphConfig:
+    """Pose-graph parameters.
+
+    Attributes:
+        odom_rot_sigma_rad: rotation std of every odometry edge [rad] ...
+        odom_rot_sigma_per_rad: ... plus this times the edge's rotation angle.
+        odom_trans_sigma_m: translation std of every odometry edge [m] ...
+        odom_trans_sigma_per_m: ... plus this times the edge's length.
+        prior_sigma: std of the prior on the first keyframe (rad and m).
+        robust: outlier handling of loop factors.
+        inlier_probability: GNC-TLS inlier threshold as a chi-square probability (6 dof).
+        huber_k: Huber threshold (whitened units) for ``RobustMode.HUBER``.
+        max_iterations: Levenberg-Marquardt iterations (per GNC step).
+        online_min_keyframes: online, the graph is re-optimised when a loop is accepted and at
+            least this many keyframes passed since the last optimisation (loops accepted in
+            between wait for the next one; the final optimisation takes all).
+    """
+
+    odom_rot_sigma_rad: float = 0.001
+    odom_rot_sigma_per_rad: float = 0.02
+    odom_trans_sigma_m: float = 0.002
+    odom_trans_sigma_per_m: float = 0.02
+    prior_sigma: float = 1e-6
+    robust: RobustMode = RobustMode.GNC_TLS
+    inlier_probability: float = 0.99
+    huber_k: float = 1.345
+    max_iterations: int = 100
+    online_min_keyframes: int = 10
+
+    def validated(self) -> "PoseGraphConfig":
+        if min(self.odom_rot_sigma_rad, self.odom_trans_sigma_m, self.prior_sigma) <= 0:
+            raise ConfigError("posegraph: sigmas must be > 0")
+        if not 0 < self.inlier_probability < 1:
+            raise ConfigError("posegraph.inlier_probability must be in (0, 1)")
+        return self
+
+
+@dataclass(frozen=True)
+class PoseGraphResult:
+    """Optimised keyframe poses.
+
+    Attributes:
+        T_map_B: (N, 4, 4) corrected keyframe body poses [m].
+        loop_inlier: (M,) bool, per loop (input order): kept by the robust optimiser.
+        loop_weight: (M,) float GNC weights (1 inlier, 0 outlier; 1 without GNC).
+        ms: optimisation wall time [ms].
+    """
+
+    T_map_B: np.ndarray
+    loop_inlier: np.ndarray
+    loop_weight: np.ndarray
+    ms: float
+
+
+def X(k: int) -> int:
+    return gtsam.symbol("x", k)
+
+
+def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, cfg: PoseGraphConfig) -> np.ndarray:
+    """(6,) std (rot [rad], trans [m]) of the odometry edge between (4, 4) poses ``T_a``, ``T_b``."""
+    T_ab = np.linalg.inv(T_a) @ T_b
+    angle = float(np.arccos(np.clip((np.trace(T_ab[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    dist = float(np.linalg.norm(T_ab[:3, 3]))
+    r = cfg.odom_rot_sigma_rad + cfg.odom_rot_sigma_per_rad * angle
+    t = cfg.odom_trans_sigma_m + cfg.odom_trans_sigma_per_m * dist
+    return np.array([r, r, r, t, t, t])
+
+
+def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequence[LoopConstraint],
+                        cfg: PoseGraphConfig | None = None, initial: np.ndarray | None = None) -> PoseGraphResult:
+    """Optimise the keyframe pose graph.
+
+    Args:
+        T_odom_B: (N, 4, 4) VIO keyframe body poses in the odometry frame [m], keyframe order.
+        loops: loop constraints between keyframe indices in [0, N).
+        cfg: parameters.
+        initial: optional (N, 4, 4) initial guess (default: the odometry poses).
+    Returns:
+        :class:`PoseGraphResult` in the map frame (= the odometry frame at keyframe 0).
+    """
+    cfg = (cfg or PoseGraphConfig()).validated()
+    T = np.asarray(T_odom_B, np.float64).reshape(-1, 4, 4)
+    n = len(T)
+    tic = time.perf_counter()
+    if n == 0:
+        return PoseGraphResult(T.copy(), np.zeros(0, bool), np.zeros(0), 0.0)
+    for lc in loops:
+        if not (0 <= lc.match_kf < n and 0 <= lc.query_kf < n):
+            raise EstimatorError(f"posegraph: loop {lc.match_kf}-{lc.query_kf} outside the {n} keyframes")
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    init = T if initial is None else np.asarray(initial, np.float64).reshape(n, 4, 4)
+    for k in range(n):
+        values.insert(X(k), gtsam.Pose3(init[k]))
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(init[0]), gtsam.noiseModel.Isotropic.Sigma(6, cfg.prior_sigma)))
+    for k in range(n - 1):
+        rel = gtsam.Pose3(np.linalg.inv(T[k]) @ T[k + 1])
+        noise = gtsam.noiseModel.Diagonal.Sigmas(odometry_sigmas(T[k], T[k + 1], cfg))
+        graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), rel, noise))
+    n_known = graph.size()
+    for lc in loops:
+        cov = lc.covariance if lc.covariance is not None else np.diag([1e-4] * 3 + [1e-3] * 3)
+        noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, np.float64))
+        if cfg.robust is RobustMode.HUBER:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k), noise)
+        graph.add(gtsam.BetweenFactorPose3(X(lc.match_kf), X(lc.query_kf), gtsam.Pose3(lc.T_match_query), noise))
+    m = len(loops)
+    weights = np.ones(m)
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(cfg.max_iterations)
+    try:
+        if cfg.robust is RobustMode.GNC_TLS and m > 0:
+            params = gtsam.GncLMParams(lm)
+            params.setLossType(gtsam.GncLossType.TLS)
+            params.setKnownInliers(list(range(n_known)))
+            opt = gtsam.GncLMOptimizer(graph, values, params)
+            opt.setInlierCostThresholdsAtProbability(cfg.inlier_probability)
+            est = opt.optimize()
+            weights = np.asarray(opt.getWeights())[n_known:].astype(float)
+            # final refinement: plain LM over the odometry and the inlier loops only (GNC leaves
+            # outliers with small but non-zero weights)
+            keep = gtsam.NonlinearFactorGraph()
+            for i in range(graph.size()):
+                if i < n_known or weights[i - n_known] > 0.5:
+                    keep.add(graph.at(i))
+            est = gtsam.LevenbergMarquardtOptimizer(keep, est, lm).optimize()
+        else:
+            est = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
+    except RuntimeError as err:
+        raise EstimatorError(f"posegraph: optimisation failed ({err})") from err
+    out = np.stack([est.atPose3(X(k)).matrix() for k in range(n)])
+    if cfg.robust is RobustMode.HUBER and m > 0:
+        # report the loops the kernel down-weighted below half as outliers
+        for i, lc in enumerate(loops):
+            f = graph.at(n_known + i)
+            w = f.noiseModel().weight(f.unwhitenedError(est)) if hasattr(f.noiseModel(), "weight") else 1.0
+            weights[i] = float(np.min(w)) if np.ndim(w) else float(w)
+    return PoseGraphResult(out, weights > 0.5, weights, (time.perf_counter() - tic) * 1e3)
+
+
+def correct_trajectory(traj: Trajectory, kf_t_ns: np.ndarray, T_odom_kf: np.ndarray, T_map_kf: np.ndarray) -> Trajectory:
+    """Apply keyframe corrections to every pose of an odometry trajectory.
+
+    The correction of keyframe k is ``C_k = T_map_Bk T_odom_Bk^-1``; a frame between keyframes
+    a and b gets C interpolated in time (rotation slerp, translation linear) and becomes
+    ``C(t) T_odom_B(t)``; frames before the first / after the last keyframe take its correction.
+
+    Args:
+        traj: odometry poses (frame "odom").
+        kf_t_ns: (N,) keyframe times [ns], increasing.
+        T_odom_kf, T_map_kf: (N, 4, 4) keyframe poses before / after the pose graph [m].
+    """
+    kf_t = np.asarray(kf_t_ns, np.int64)
+    if len(kf_t) == 0 or len(traj) == 0:
+        return traj
+    C = np.asarray(T_map_kf) @ np.linalg.inv(np.asarray(T_odom_kf))
+    t = np.asarray(traj.t_ns, np.int64)
+    tq = np.clip(t, kf_t[0], kf_t[-1])
+    if len(kf_t) == 1:
+        R_c = np.repeat(C[:1, :3, :3], len(t), axis=0)
+        p_c = np.repeat(C[:1, :3, 3], len(t), axis=0)
+    else:
+        x = (kf_t - kf_t[0]).astype(np.float64)
+        xq = (tq - kf_t[0]).astype(np.float64)
+        R_c = Slerp(x, Rotation.from_matrix(C[:, :3, :3]))(xq).as_matrix()
+        p_c = np.stack([np.interp(xq, x, C[:, i, 3]) for i in range(3)], axis=1)
+    T_odom = traj.matrices()
+    T_out = np.zeros_like(T_odom)
+    T_out[:, :3, :3] = R_c @ T_odom[:, :3, :3]
+    T_out[:, :3, 3] = np.einsum("nij,nj->ni", R_c, T_odom[:, :3, 3]) + p_c
+    T_out[:, 3, 3] = 1.0
+    return Trajectory.from_matrices(t, T_out, traj.frame)
