@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from vio.errors import EvalError
 from vio.eval.config import Alignment
@@ -37,6 +38,8 @@ class AlignmentResult:
         scale: scale factor (1 unless SIM3).
         method: the alignment used.
         n_used: number of matched pose pairs the alignment was computed from.
+        from_orientations: True when the positions were too concentrated to fix the rotation
+            (e.g. a static camera) and the rotation came from the orientations instead.
     """
 
     rotation: np.ndarray
@@ -44,6 +47,7 @@ class AlignmentResult:
     scale: float
     method: Alignment
     n_used: int
+    from_orientations: bool = False
 
     def matrix(self) -> np.ndarray:
         """(4, 4) Sim(3) matrix ``[[s R, t], [0, 1]]``."""
@@ -134,6 +138,27 @@ def posyaw_single(R_est: np.ndarray, p_est: np.ndarray, R_gt: np.ndarray, p_gt: 
     return R, p_gt - R @ p_est
 
 
+MIN_POSITION_SPREAD_M = 0.01
+"""Below this RMS distance of the positions from their centroid, positions cannot fix a rotation."""
+
+
+def orientation_alignment(R_gt: np.ndarray, R_est: np.ndarray, p_gt: np.ndarray, p_est: np.ndarray,
+                          yaw_only: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation from orientations, for degenerate (near-static) position sets.
+
+    The rotation is the chordal mean of ``R_gt_i R_est_iᵀ`` (scipy ``Rotation.mean``),
+    reduced to its yaw for 4-DoF; the translation matches the centroids.
+
+    Args:
+        R_gt, R_est: (N, 3, 3) matched orientations.
+        p_gt, p_est: (N, 3) matched positions [m].
+        yaw_only: keep only the rotation about world z (posyaw).
+    """
+    D = (Rotation.from_matrix(R_gt) * Rotation.from_matrix(R_est).inv()).mean().as_matrix()
+    R = _rot_z(float(np.arctan2(D[1, 0], D[0, 0]))) if yaw_only else D
+    return R, p_gt.mean(axis=0) - R @ p_est.mean(axis=0)
+
+
 def align(gt: Trajectory, est: Trajectory, method: Alignment, n: int | None = None) -> AlignmentResult:
     """Alignment of matched trajectories (``gt[i]`` and ``est[i]`` at the same time).
 
@@ -151,6 +176,11 @@ def align(gt: Trajectory, est: Trajectory, method: Alignment, n: int | None = No
     if n_used < 1:
         raise EvalError("alignment: no pose pairs to align on (is --align-first-s too short?)")
     pe, pg = est.p_W_X[:n_used], gt.p_W_X[:n_used]
+    spread = float(np.sqrt(np.mean(np.sum((pg - pg.mean(axis=0)) ** 2, axis=1))))
+    if n_used > 1 and spread < MIN_POSITION_SPREAD_M:
+        R, t = orientation_alignment(gt.R_W_X[:n_used], est.R_W_X[:n_used], pg, pe,
+                                     yaw_only=method is Alignment.POSYAW)
+        return AlignmentResult(R, t, 1.0, method, n_used, from_orientations=True)
     if method is Alignment.POSYAW:
         if n_used == 1:
             R, t = posyaw_single(est.R_W_X[0], pe[0], gt.R_W_X[0], pg[0])

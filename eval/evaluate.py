@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vio.errors import EvalError
-from vio.eval.align import AlignmentResult, align
+from vio.eval.align import MIN_POSITION_SPREAD_M, AlignmentResult, align
 from vio.eval.config import Alignment, EvalConfig, RpeSpec
 from vio.eval.metrics import ate_errors, relative_errors, rpe_pairs, stats
 from vio.eval.segments import SegmentErrors, lengths_from_percent, segment_errors
@@ -176,6 +176,9 @@ def evaluate(gt: Trajectory, est: Trajectory, config: EvalConfig | None = None) 
         t_rel = (g.t_ns - g.t_ns[0]).astype(np.float64) * 1e-9
         n_align = int(np.count_nonzero(t_rel <= cfg.align_first_s))
     alignment = align(g, e, cfg.align, n_align)
+    if alignment.from_orientations:
+        _warn(f"{cfg.align.value} alignment: the ground-truth positions barely move (RMS spread under "
+              f"{MIN_POSITION_SPREAD_M * 100:g} cm), so the rotation was aligned on the orientations instead")
     ea = alignment.apply(e)
 
     trans, rot, dp = ate_errors(g, ea)

@@ -106,6 +106,7 @@ def report_dict(res: EvalResult, inputs: dict[str, Any] | None = None, extra: di
             "scale": a.scale,
             "yaw_deg": a.yaw_deg(),
             "n_used": a.n_used,
+            "from_orientations": a.from_orientations,
             "align_first_s": cfg.align_first_s,
             "scale_error_pct": 100.0 * (a.scale - 1.0) if a.method is Alignment.SIM3 else None,
         },

@@ -193,3 +193,28 @@ def test_a_low_match_ratio_warns_with_what_to_try():
     assert res.association.pairs == 160
     assert any("matched within" in w and "--t-offset" in w for w in res.warnings)
     assert not evaluate(gt, gt, _cfg(Alignment.SE3)).warnings
+
+
+def test_a_static_trajectory_is_aligned_on_its_orientations_not_on_position_jitter():
+    """Positions of a standing drone (mm jitter) cannot fix a rotation; orientations can."""
+    from scipy.spatial.transform import Rotation
+
+    from vio.eval.align import align
+    from vio.eval.config import Alignment
+    from vio.types import Trajectory
+
+    rng = np.random.default_rng(3)
+    n = 50
+    t = np.arange(n, dtype=np.int64) * 50_000_000
+    R_gt = Rotation.from_euler("xyz", [0.3, -0.2, 1.0]).as_matrix()
+    gt = Trajectory(t, 1e-3 * rng.standard_normal((n, 3)) + [1.0, 2.0, 0.9], np.repeat(R_gt[None], n, axis=0))
+    yaw = Rotation.from_euler("z", 2.0).as_matrix()
+    est = Trajectory(t, 1e-3 * rng.standard_normal((n, 3)), np.repeat((yaw @ R_gt)[None], n, axis=0))
+    for method in (Alignment.SE3, Alignment.POSYAW):
+        res = align(gt, est, method)
+        assert res.from_orientations
+        rot_err = Rotation.from_matrix(res.apply(est).R_W_X[0] @ R_gt.T).magnitude()
+        assert np.degrees(rot_err) < 1e-6
+    s = np.linspace(0, np.pi, n)
+    moving = Trajectory(t, np.stack([np.cos(s), np.sin(s), 0.1 * s], axis=1), gt.R_W_X)
+    assert not align(moving, moving, Alignment.SE3).from_orientations
