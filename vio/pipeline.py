@@ -10,6 +10,7 @@ Which folder owns which step:
 
 from __future__ import annotations
 
+import contextlib
 import resource
 import sys
 import time
@@ -71,80 +72,109 @@ class Pipeline:
         tracker = StereoTracker(seq.rig, cfg.frontend)
         smoother = Smoother(tracker.camera, seq.imu_noise, cfg.backend)
         loop = LoopClosure(tracker.camera, cfg.loop, cfg.posegraph, cfg.seed) if cfg.loop.enabled else None
-        total = len(seq.index_range(start_s, seconds))
-        online_t: list[int] = []
-        online_T: list[np.ndarray] = []
-        ms = {"decode": 0.0, "frontend": 0.0, "backend": 0.0, "loop": 0.0}
-        tracks_per_frame: list[int] = []
-        wall0 = time.perf_counter()
+        frame_idx = seq.index_range(start_s, seconds)
+        clock = StageClock()
+        online = _PoseList()
+        tracks: list[int] = []
         frames = seq.frames_with_imu(start_s, seconds)
-        for done in range(1, total + 1):
-            tic = time.perf_counter()
-            frame, imu = next(frames)
-            t_decoded = time.perf_counter()
-            R_Bprev_Bcur = None
-            if imu is not None:
-                smoother.add_imu(imu)
-                R_Bprev_Bcur = integrate_gyro(imu, smoother.bias_gyro)
-            obs = tracker.track(frame, R_Bprev_Bcur)
-            t_tracked = time.perf_counter()
-            estimate = smoother.add_frame(obs)
-            t_done = time.perf_counter()
-            ms["decode"] += (t_decoded - tic) * 1e3
-            ms["frontend"] += (t_tracked - t_decoded) * 1e3
-            ms["backend"] += (t_done - t_tracked) * 1e3
-            tracks_per_frame.append(len(obs))
-            if (loop is not None and estimate is not None and estimate.is_keyframe
-                    and estimate.kf_index is not None and tracker.last_rectified is not None):
-                loop.on_keyframe(estimate.kf_index, estimate.t_ns, *tracker.last_rectified, smoother.keyframes)
-                ms["loop"] += (time.perf_counter() - t_done) * 1e3
+        for done in range(1, len(frame_idx) + 1):
+            with clock("decode"):
+                frame, imu = next(frames)                    # StereoFrame, IMU since the last frame
+            with clock("frontend"):
+                R_pred = None if imu is None else integrate_gyro(imu, smoother.bias_gyro)
+                obs = tracker.track(frame, R_pred)           # FrameObservations (rectified pixels)
+            with clock("backend"):
+                if imu is not None:
+                    smoother.add_imu(imu)
+                estimate = smoother.add_frame(obs)           # FrameEstimate, None while initialising
+            if estimate is not None and loop is not None and estimate.is_keyframe:
+                with clock("loop"):
+                    loop.on_keyframe(estimate.kf_index, estimate.t_ns, *tracker.last_rectified, smoother.keyframes)
             if estimate is not None:
-                online_t.append(estimate.t_ns)
-                online_T.append(estimate.T_W_B if loop is None else loop.to_map(estimate.T_W_B))
+                online.append(estimate.t_ns, estimate.T_W_B if loop is None else loop.to_map(estimate.T_W_B))
+            tracks.append(len(obs))
             if progress is not None:
-                progress(Progress(done, total, estimate, len(obs)))
-        wall_s = time.perf_counter() - wall0
+                progress(Progress(done, len(frame_idx), estimate, len(obs)))
+        t_ns = seq.frame_t_ns[frame_idx]
+        duration_s = float(t_ns[-1] - t_ns[0]) * 1e-9 if len(t_ns) > 1 else 0.0
+        return _finish(tracker, smoother, loop, online.trajectory(), clock, tracks, duration_s)
 
-        backend_stats = smoother.stats()
-        if not smoother.initialised:
-            reason = backend_stats.get("init_wait_reason") or "no reason recorded"
-            raise InitError(f"the sequence ended before the estimator initialised ({reason})")
-        trajectory_odom = smoother.trajectory()
-        keyframes = smoother.keyframes()
-        trajectory = trajectory_odom
-        if loop is not None:
-            trajectory, keyframes = loop.finish(keyframes, trajectory_odom)
-        loop_stats = loop.stats() if loop is not None else {
-            "loop_closures": [], "loop_closures_accepted": 0, "loop_candidates": 0, "loop_rejected": 0}
-        online = (
-            Trajectory.from_matrices(np.asarray(online_t, np.int64), np.stack(online_T))
-            if online_t else Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
-        )
-        duration_s = float(seq.frame_t_ns[seq.index_range(start_s, seconds)][-1]
-                           - seq.frame_t_ns[seq.index_range(start_s, seconds)][0]) * 1e-9 if total > 1 else 0.0
-        stats = {
-            "frames": total,
-            "frames_estimated": len(trajectory),
-            "keyframes": backend_stats.get("keyframes"),
-            "sequence_duration_s": duration_s,
-            "wall_time_s": wall_s,
-            "real_time_factor": duration_s / wall_s if wall_s > 0 else None,
-            "frames_per_s": total / wall_s if wall_s > 0 else None,
-            "time_per_stage_ms": {k: {"total": v, "per_frame": v / max(total, 1)} for k, v in ms.items()},
-            "tracked_features_per_frame": tracks_per_frame,
-            "peak_rss_mb": peak_rss_mb(),
-            "frontend": tracker.stats(),
-            "backend": backend_stats,
-        } | loop_stats
-        return RunResult(
-            trajectory=trajectory,
-            trajectory_online=online,
-            keyframes=keyframes,
-            landmarks_W=smoother.landmarks(),
-            loops=[] if loop is None else list(loop.loops),
-            stats=stats,
-            trajectory_odom=trajectory_odom,
-        )
+
+class StageClock:
+    """Accumulated wall time per pipeline stage [ms]: ``with clock("frontend"): ...``."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {"decode": 0.0, "frontend": 0.0, "backend": 0.0, "loop": 0.0}
+        self.t0 = time.perf_counter()
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        tic = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[stage] = self.ms.get(stage, 0.0) + (time.perf_counter() - tic) * 1e3
+
+    def elapsed_s(self) -> float:
+        return time.perf_counter() - self.t0
+
+
+class _PoseList:
+    """Timestamped (4, 4) poses collected one at a time."""
+
+    def __init__(self) -> None:
+        self.t_ns: list[int] = []
+        self.T: list[np.ndarray] = []
+
+    def append(self, t_ns: int, T_W_B: np.ndarray) -> None:
+        self.t_ns.append(int(t_ns))
+        self.T.append(T_W_B)
+
+    def trajectory(self) -> Trajectory:
+        if not self.t_ns:
+            return Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+        return Trajectory.from_matrices(np.asarray(self.t_ns, np.int64), np.stack(self.T))
+
+
+def _finish(tracker: StereoTracker, smoother: Smoother, loop: LoopClosure | None, online: Trajectory,
+            clock: StageClock, tracks: list[int], duration_s: float) -> RunResult:
+    """Final estimates (loop-corrected when loop closure ran) and the run statistics."""
+    wall_s = clock.elapsed_s()
+    backend_stats = smoother.stats()
+    if not smoother.initialised:
+        reason = backend_stats.get("init_wait_reason") or "no reason recorded"
+        raise InitError(f"the sequence ended before the estimator initialised ({reason})")
+    trajectory_odom = smoother.trajectory()
+    keyframes = smoother.keyframes()
+    trajectory = trajectory_odom
+    if loop is not None:
+        trajectory, keyframes = loop.finish(keyframes, trajectory_odom)
+    loop_stats = loop.stats() if loop is not None else {
+        "loop_closures": [], "loop_closures_accepted": 0, "loop_candidates": 0, "loop_rejected": 0}
+    total = len(tracks)
+    stats = {
+        "frames": total,
+        "frames_estimated": len(trajectory),
+        "keyframes": backend_stats.get("keyframes"),
+        "sequence_duration_s": duration_s,
+        "wall_time_s": wall_s,
+        "real_time_factor": duration_s / wall_s if wall_s > 0 else None,
+        "frames_per_s": total / wall_s if wall_s > 0 else None,
+        "time_per_stage_ms": {k: {"total": v, "per_frame": v / max(total, 1)} for k, v in clock.ms.items()},
+        "tracked_features_per_frame": tracks,
+        "peak_rss_mb": peak_rss_mb(),
+        "frontend": tracker.stats(),
+        "backend": backend_stats,
+    } | loop_stats
+    return RunResult(
+        trajectory=trajectory,
+        trajectory_online=online,
+        keyframes=keyframes,
+        landmarks_W=smoother.landmarks(),
+        loops=[] if loop is None else list(loop.loops),
+        stats=stats,
+        trajectory_odom=trajectory_odom,
+    )
 
 
 def peak_rss_mb() -> float:
