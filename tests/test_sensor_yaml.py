@@ -230,7 +230,7 @@ def test_an_extrinsic_that_is_not_a_rotation_is_rejected(data: str, fragment: st
     (tmp_path / "sensor.yaml").write_text(bad)
     with pytest.raises(DatasetError, match=fragment) as exc:
         read_imu_yaml(tmp_path / "sensor.yaml")
-    assert f"sensor.yaml:7: T_BS: " in str(exc.value)
+    assert "sensor.yaml:7: T_BS: " in str(exc.value)
 
 
 @pytest.mark.parametrize(

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from vio.datasets.trajectory_io import write_tum
+from vio.stats import jsonable
 from vio.types import RunResult, Trajectory
 
 
@@ -55,23 +56,7 @@ def write_run(run_dir: Path, result: RunResult, config_yaml: str, log_text: str,
     write_tum(run_dir / "keyframes.txt", keyframe_trajectory(result), header=header + ", keyframes")
     write_ply(run_dir / "landmarks.ply", result.landmarks_W)
     stats = dict(result.stats) | extra_stats
-    (run_dir / "stats.json").write_text(json.dumps(_jsonable(stats), indent=2) + "\n", encoding="utf-8")
+    (run_dir / "stats.json").write_text(json.dumps(jsonable(stats), indent=2) + "\n", encoding="utf-8")
     (run_dir / "config.yaml").write_text(config_yaml, encoding="utf-8")
     (run_dir / "run.log").write_text(log_text, encoding="utf-8")
 
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.floating,)):
-        v = float(obj)
-        return v if np.isfinite(v) else None
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    return obj

@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     from vio.errors import VioError
     from vio.eval import colmap_ref as cr
     from vio.fsutil import atomic_output_dir
+    from vio.stats import jsonable
 
     seq = open_euroc(args.dataset, gt_tum=args.gt)
     idx_span = np.asarray(seq.index_range(args.start, args.seconds), dtype=np.int64)
@@ -193,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
             shutil.rmtree(tmp / "images", ignore_errors=True)
             (tmp / "database.db").unlink(missing_ok=True)
             (tmp / "vocab_tree.bin").unlink(missing_ok=True)
-        (tmp / "colmap_report.json").write_text(json.dumps(_jsonable(report), indent=2) + "\n", encoding="utf-8")
+        (tmp / "colmap_report.json").write_text(json.dumps(jsonable(report), indent=2) + "\n", encoding="utf-8")
 
     _print_summary(args.out, report)
     return 0
@@ -207,26 +208,6 @@ def _tol_ns(traj: Any) -> int:
         return 10_000_000
     half = int(np.median(np.diff(traj.t_ns)) // 2)
     return int(min(10_000_000, max(1_000_000, half)))
-
-
-def _jsonable(obj: Any) -> Any:
-    import math
-
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(float(obj)) else None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def _print_summary(out: Path, report: dict[str, Any]) -> None:
