@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from vio.datasets.table import read_text_file
 from vio.errors import DatasetError
 from vio.fsutil import atomic_write_text
 from vio.types import CameraModel, DistortionModel, ImuNoise
@@ -116,19 +117,7 @@ def _is_number(x: Any) -> bool:
 def _load(path: str | Path) -> tuple[dict[str, Any], dict[str, int]]:
     """Parse a sensor.yaml -> (values, 1-based line of each top-level key)."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        kind = "calibration file" if path.name.endswith((".yaml", ".yml")) else "file"
-        raise DatasetError(path, f"{kind} not found") from None
-    except IsADirectoryError:
-        raise DatasetError(path, "is a folder, expected a sensor.yaml file") from None
-    except OSError as err:
-        raise DatasetError(path, f"cannot read: {err.strerror}") from err
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as err:
-        raise DatasetError(path, f"not a text file (byte {err.start} is not UTF-8)") from err
+    text = read_text_file(path, "calibration file" if path.name.endswith((".yaml", ".yml")) else "file")
     lines = text.splitlines()
     # Blank out directives ('%YAML:1.0', '%YAML 1.0') and the document marker, keeping line numbers.
     for i, line in enumerate(lines):

@@ -45,6 +45,22 @@ class Table:
         return len(self.rows)
 
 
+def read_text_file(path: Path, what: str = "file") -> str:
+    """The UTF-8 text of ``path``; DatasetError (naming ``what``) if missing, a folder, unreadable or binary."""
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetError(path, f"{what} not found") from None
+    except IsADirectoryError:
+        raise DatasetError(path, f"is a folder, expected a {what}") from None
+    except OSError as err:
+        raise DatasetError(path, f"cannot read: {err.strerror}") from err
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise DatasetError(path, f"not a text file (byte {err.start} is not UTF-8)") from err
+
+
 def read_table(path: str | Path, ncols: int | tuple[int, ...], *, allow_empty: bool = False) -> Table:
     """Read a table whose rows all have one of the column counts ``ncols``.
 
@@ -53,18 +69,7 @@ def read_table(path: str | Path, ncols: int | tuple[int, ...], *, allow_empty: b
     """
     path = Path(path)
     counts = (ncols,) if isinstance(ncols, int) else tuple(ncols)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise DatasetError(path, "file not found") from None
-    except IsADirectoryError:
-        raise DatasetError(path, "is a folder, expected a file") from None
-    except OSError as err:
-        raise DatasetError(path, f"cannot read: {err.strerror}") from err
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as err:
-        raise DatasetError(path, f"not a text file (byte {err.start} is not UTF-8)") from err
+    text = read_text_file(path)
     rows: list[list[str]] = []
     lines: list[int] = []
     header: list[str] | None = None
