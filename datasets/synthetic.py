@@ -72,15 +72,16 @@ EUROC_GYRO_RANDOM_WALK = 1.9393e-05  # [rad / s^2 / sqrt(Hz)]
 EUROC_ACC_NOISE_DENSITY = 2.0000e-3  # [m / s^2 / sqrt(Hz)]
 EUROC_ACC_RANDOM_WALK = 3.0000e-3  # [m / s^3 / sqrt(Hz)]
 GRAVITY_M_S2 = 9.81
-GENERATOR_VERSION = 1  # bump when the output of a given config changes (cache keys, synth.json)
+GENERATOR_VERSION = 2  # bump when the output of a given config changes (cache keys, synth.json)
 
 IMU_CSV_HEADER = (
     "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
     "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"
 )
 CAMERA_CSV_HEADER = "#timestamp [ns],filename"
-_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
-               cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+# PNGs as EuRoC ships them: stored (uncompressed) deflate blocks, SUB row filter; lossless like any PNG.
+# They decode about as fast as real EuRoC files (1.0 vs 1.7 ms here), so benchmarks stay representative.
+_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 
 Progress = Callable[[int, int], None]
 """``progress(done, total)``: called after each written stereo frame."""

@@ -118,7 +118,7 @@ class FrontendConfig:
     ransac_threshold_px: float = 1.5
     ransac_confidence: float = 0.999
     ransac_max_iterations: int = 200
-    kf_min_parallax_px: float = 15.0
+    kf_min_parallax_px: float = 25.0
     kf_min_tracked_fraction: float = 0.6
     kf_max_gap_s: float = 0.5
     kf_min_gap_frames: int = 1
