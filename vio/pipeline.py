@@ -178,6 +178,16 @@ def _finish(tracker: StereoTracker, smoother: Smoother, loop: LoopClosure | None
 
 
 def peak_rss_mb() -> float:
-    """Peak resident set size of this process [MiB]."""
+    """Peak resident set size of this process [MiB].
+
+    Linux: ``VmHWM`` of ``/proc/self/status`` (``ru_maxrss`` survives ``exec`` and would report a
+    parent's peak for a freshly started child); elsewhere ``ru_maxrss``.
+    """
+    try:
+        for line in open("/proc/self/status", encoding="ascii"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)
