@@ -33,12 +33,12 @@ VERSION = 1
 DESCRIPTOR_BYTES = 32  # ORB: 256 bits
 DEFAULT_PATH = Path(__file__).resolve().parent / "data" / "orb_vocabulary.npz"
 
-_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
 
 
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamming distances between (..., 32) uint8 descriptors, broadcasting -> (...) int."""
-    return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=-1, dtype=np.int32)
+    x = np.ascontiguousarray(np.bitwise_xor(a, b))
+    return np.bitwise_count(x.view(np.uint64)).sum(axis=-1, dtype=np.int32)
 
 
 def _check_descriptors(desc: np.ndarray) -> np.ndarray:
