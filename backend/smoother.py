@@ -315,7 +315,7 @@ class Smoother:
             t_out.append(rec.t_ns)
             T_out.append(_nav_to_T(pim.predict(kf.nav, kf.bias)))
         if not t_out:
-            return Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+            return Trajectory.empty()
         order = np.argsort(np.asarray(t_out), kind="stable")
         T = np.asarray(T_out)[order]
         return Trajectory.from_matrices(np.asarray(t_out, np.int64)[order], T)

@@ -199,36 +199,33 @@ def _boxes(ax, data: list[np.ndarray], labels: list[str], color: str) -> None:
     ax.grid(True, axis="y", alpha=0.3)
 
 
+def _box_pair(labels: list[str], trans: list[np.ndarray], rot: list[np.ndarray], xlabel: str,
+              trans_label: str, rot_label: str, trans_title: str, rot_title: str) -> Figure:
+    """Two box-plot panels (translation, rotation) over the same labelled groups."""
+    fig = _figure(10, 4.2)
+    for ax, data, color, ylabel, title in zip(fig.subplots(1, 2), (trans, rot), (EST_COLOR, "#9467bd"),
+                                              (trans_label, rot_label), (trans_title, rot_title)):
+        _boxes(ax, data, labels, color)
+        ax.set_ylabel(ylabel)
+        ax.set_xlabel(xlabel)
+        ax.set_title(title)
+    return fig
+
+
 def fig_segments(res: EvalResult) -> Figure:
     """Box plots of the relative errors per sub-trajectory length."""
-    fig = _figure(10, 4.2)
-    a1, a2 = fig.subplots(1, 2)
     labels = [f"{s.length_m:g}\n(n={len(s.i)})" for s in res.segments]
-    _boxes(a1, [s.trans_pct for s in res.segments], labels, EST_COLOR)
-    a1.set_ylabel("translation error [% of length]")
-    a1.set_xlabel("sub-trajectory length [m]")
-    a1.set_title("Relative translation error")
-    _boxes(a2, [s.rot_deg_per_m for s in res.segments], labels, "#9467bd")
-    a2.set_ylabel("rotation error [deg/m]")
-    a2.set_xlabel("sub-trajectory length [m]")
-    a2.set_title("Relative rotation error")
-    return fig
+    return _box_pair(labels, [s.trans_pct for s in res.segments], [s.rot_deg_per_m for s in res.segments],
+                     "sub-trajectory length [m]", "translation error [% of length]", "rotation error [deg/m]",
+                     "Relative translation error", "Relative rotation error")
 
 
 def fig_rpe(res: EvalResult) -> Figure:
     """Box plots of the RPE of each delta (translation and rotation)."""
-    fig = _figure(10, 4.2)
-    a1, a2 = fig.subplots(1, 2)
     labels = [f"{r.spec.label}\n(n={len(r.i)})".replace(" (all pairs)", "\nall pairs") for r in res.rpe]
-    _boxes(a1, [r.trans_m for r in res.rpe], labels, EST_COLOR)
-    a1.set_ylabel("RPE translation [m]")
-    a1.set_xlabel("delta")
-    a1.set_title("Relative pose error, translation")
-    _boxes(a2, [r.rot_deg for r in res.rpe], labels, "#9467bd")
-    a2.set_ylabel("RPE rotation [deg]")
-    a2.set_xlabel("delta")
-    a2.set_title("Relative pose error, rotation")
-    return fig
+    return _box_pair(labels, [r.trans_m for r in res.rpe], [r.rot_deg for r in res.rpe], "delta",
+                     "RPE translation [m]", "RPE rotation [deg]",
+                     "Relative pose error, translation", "Relative pose error, rotation")
 
 
 PLOT_TITLES = {

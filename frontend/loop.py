@@ -39,6 +39,7 @@ import numpy as np
 
 from vio.errors import ConfigError
 from vio.frontend.vocabulary import DEFAULT_PATH, Vocabulary
+from vio.stats import summarize
 from vio.types import LoopConstraint, RectifiedStereoCamera
 
 
@@ -471,13 +472,7 @@ class LoopDetector:
     # ------------------------------------------------------------------ statistics
     def stats(self) -> dict:
         """Counts and timings [ms] (JSON-serialisable)."""
-        def summary(v: list[float]) -> dict:
-            if not v:
-                return {"count": 0}
-            a = np.asarray(v)
-            return {"count": int(len(a)), "mean": float(a.mean()), "median": float(np.median(a)),
-                    "p95": float(np.percentile(a, 95)), "max": float(a.max())}
         return {"keyframes": len(self._kfs), "queries_with_candidates": self.candidates,
                 "verified": self.verified, "rejected": self.rejected, "rejections": dict(self.rejections),
-                "ms_features": summary(self.ms_extract), "ms_recognition_verification": summary(self.ms_query),
-                "ms_total": summary(self.ms_total)}
+                "ms_features": summarize(self.ms_extract), "ms_recognition_verification": summarize(self.ms_query),
+                "ms_total": summarize(self.ms_total)}

@@ -1,4 +1,4 @@
-"""Small SE(3)/SO(3) helpers on numpy arrays (scipy ``Rotation`` underneath)."""
+"""Rotation helpers on numpy arrays (scipy ``Rotation`` underneath)."""
 
 from __future__ import annotations
 
@@ -29,21 +29,3 @@ def integrate_gyro(imu: ImuBatch, bias_gyro: np.ndarray | None = None) -> np.nda
         R = R * step
     return R.as_matrix()
 
-
-def se3_inverse(T: np.ndarray) -> np.ndarray:
-    """Inverse of a (4, 4) rigid transform (or a (N, 4, 4) stack)."""
-    T = np.asarray(T, dtype=np.float64)
-    R = np.swapaxes(T[..., :3, :3], -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = R
-    out[..., :3, 3] = -(R @ T[..., :3, 3:4])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(4, 4) transform from a (3, 3) rotation and (3,) translation."""
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
-    return T

@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from vio.backend.posegraph import PoseGraphConfig, PoseGraphResult, correct_trajectory, optimize_pose_graph
 from vio.frontend.loop import LoopConfig, LoopDetector, LoopResult
+from vio.stats import summarize
 from vio.types import KeyframeState, LoopConstraint, RectifiedStereoCamera, Trajectory
 
 
@@ -150,20 +151,14 @@ class LoopClosure:
                 "posegraph_inlier": None if final_inlier is None or i >= len(final_inlier) else final_inlier[i],
             })
 
-        def summary(v: list[float]) -> dict:
-            if not v:
-                return {"count": 0}
-            a = np.asarray(v)
-            return {"count": int(len(a)), "mean": float(a.mean()), "max": float(a.max()), "total": float(a.sum())}
-
         return {
             "loop_closures": closures,
             "loop_closures_accepted": len(self.loops),
             "loop_candidates": d.candidates,
             "loop_rejected": d.rejected,
-            "loop": d.stats() | {"posegraph_online_ms": summary(self.ms_optimize),
+            "loop": d.stats() | {"posegraph_online_ms": summarize(self.ms_optimize),
                                  "worker_thread": self.detector.cfg.worker_thread,
-                                 "worker_wait_ms": summary(self.ms_wait),
+                                 "worker_wait_ms": summarize(self.ms_wait),
                                  "posegraph_final_ms": None if self.final is None else self.final.ms,
-                                 "online_jump_m": summary(self.jumps_m)},
+                                 "online_jump_m": summarize(self.jumps_m)},
         }

@@ -132,7 +132,7 @@ class _PoseList:
 
     def trajectory(self) -> Trajectory:
         if not self.t_ns:
-            return Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+            return Trajectory.empty()
         return Trajectory.from_matrices(np.asarray(self.t_ns, np.int64), np.stack(self.T))
 
 

@@ -42,7 +42,7 @@ def keyframe_trajectory(result: RunResult) -> Trajectory:
     """Keyframe body poses as a trajectory."""
     kfs = result.keyframes
     if not kfs:
-        return Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+        return Trajectory.empty()
     return Trajectory.from_matrices(np.array([k.t_ns for k in kfs], np.int64), np.stack([k.T_W_B for k in kfs]))
 
 

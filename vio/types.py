@@ -509,6 +509,11 @@ class Trajectory:
         return cls(t_ns, p_W_X, R, frame)
 
     @classmethod
+    def empty(cls, frame: str = "B") -> "Trajectory":
+        """A trajectory with no poses."""
+        return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)), frame)
+
+    @classmethod
     def from_matrices(cls, t_ns: np.ndarray, T_W_X: np.ndarray, frame: str = "B") -> "Trajectory":
         """Build from (N, 4, 4) poses."""
         T = np.asarray(T_W_X, dtype=np.float64).reshape(-1, 4, 4)
