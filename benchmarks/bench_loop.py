@@ -1,6 +1,6 @@
 """Loop-closure benchmark: ATE with and without loop closure, false loops, cost.
 
-``python benchmarks/bench_loop.py [--out bench_loop] [--datasets DIR] [NAME ...]``
+``python benchmarks/bench_loop.py [--out bench_loop] [--datasets DIR] [--main-thread] [NAME ...]``
 (``--datasets DIR``: use ``DIR/NAME`` when it exists instead of generating; each run folder
 ``OUT/NAME`` already holding a ``stats.json`` is re-evaluated, not re-run).
 
@@ -21,6 +21,11 @@ Sequences (generated once and cached by ``vio.commands.demo.synth_cached``):
 Each sequence runs once through ``vio run`` (loop closure on); ``trajectory_odom.txt`` of the
 same run is the odometry-only result (the loop closer never feeds back into the odometry, so
 it equals a ``--no-loop-closure`` run). ATE: SE(3)-aligned RMSE (``vio.eval``).
+
+Cost: ``stats.json``'s per-keyframe loop timings (ORB description + bag of words, then
+recognition + verification; "CPU": the thread CPU time of the whole step). By default detection runs in its worker thread next to the
+odometry, so these include waiting for the CPU and the GIL; ``--main-thread`` (with
+``taskset -c 0``) measures the detection alone, one keyframe after the other.
 
 False loops: an accepted loop is *false* when its relative pose ``T_match_query`` disagrees with
 the ground truth relative pose of the two keyframes by more than 0.3 m or 5 deg (a loop between
@@ -150,7 +155,15 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("bench_loop"))
     ap.add_argument("--datasets", type=Path, default=None,
                     help="folder with already generated sequences named like the benchmark names (else generate)")
+    ap.add_argument("--main-thread", action="store_true",
+                    help="run loop detection in the main thread (loop.worker_thread: false): its per-keyframe "
+                         "cost is then measured without sharing the CPU with the odometry (pin with taskset -c 0)")
     args = ap.parse_args()
+    config = None
+    if args.main_thread:
+        args.out.mkdir(parents=True, exist_ok=True)
+        config = args.out / "loop_main_thread.yaml"
+        config.write_text("loop:\n  worker_thread: false\n")
     from vio.datasets.euroc import open_euroc
     from vio.datasets.trajectory_io import read_tum
 
@@ -161,6 +174,8 @@ def main() -> int:
         run_dir = args.out / name
         if not (run_dir / "stats.json").is_file():
             cmd = [sys.executable, "-m", "vio", "-q", "run", str(ds), "--out", str(run_dir)]
+            if config is not None:
+                cmd += ["--config", str(config)]
             if spec.get("run_seconds"):
                 cmd += ["--start", str(spec.get("run_start", 0.0)), "--seconds", str(spec["run_seconds"])]
             proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -186,6 +201,8 @@ def main() -> int:
             "ms_features_mean": (lstat.get("ms_features") or {}).get("mean"),
             "ms_recognition_verification_mean": (lstat.get("ms_recognition_verification") or {}).get("mean"),
             "ms_loop_total_mean": (lstat.get("ms_total") or {}).get("mean"),
+            "ms_loop_total_cpu_mean": (lstat.get("ms_total_cpu") or {}).get("mean"),
+            "loop_worker_thread": lstat.get("worker_thread"),
             "posegraph_online_ms": lstat.get("posegraph_online_ms"),
             "posegraph_final_ms": lstat.get("posegraph_final_ms"),
             "online_jump_m": lstat.get("online_jump_m"),
@@ -196,7 +213,7 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_loop.json").write_text(json.dumps(rows, indent=2) + "\n")
     lines = ["| sequence | KFs | ATE odom [m] | ATE LC [m] | ratio | loops | false | candidates | rejected | "
-             "features / recog+verif [ms/KF] | pose graph online mean [ms] | GT revisits |", "|" + "---|" * 12]
+             "features / recog+verif / total (CPU) [ms/KF] | pose graph online mean [ms] | GT revisits |", "|" + "---|" * 12]
     for r in rows:
         if "failed" in r:
             lines.append(f"| {r['name']} | FAILED: {r['failed']} |")
@@ -206,7 +223,9 @@ def main() -> int:
             f"| {r['name']} | {r['keyframes']} | {r['ate_odom_m']:.4f} | {r['ate_lc_m']:.4f} | "
             f"{r['ate_lc_m'] / r['ate_odom_m']:.2f} | {r['loops_accepted']} | {r['false_loops']} | "
             f"{r['loop_candidates']} | {r['loop_rejected']} | {r['ms_features_mean'] or 0:.1f} / "
-            f"{r['ms_recognition_verification_mean'] or 0:.1f} | {pg if pg is None else round(pg, 1)} | "
+            f"{r['ms_recognition_verification_mean'] or 0:.1f} / {r['ms_loop_total_mean'] or 0:.1f}"
+            f" ({r['ms_loop_total_cpu_mean'] or 0:.1f})"
+            f"{' (worker thread)' if r['loop_worker_thread'] else ' (main thread)'} | {pg if pg is None else round(pg, 1)} | "
             f"{r['gt_revisit_pairs_1hz']} |")
     (args.out / "bench_loop.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -15,7 +15,11 @@ Training images (rectified left images, as the loop detector sees them):
 * real: every left image of ``/work/shared/data/euroc_v101_head`` (40 frames of
   EuRoC V1_01).
 
-Features: ``vio.frontend.loop.make_orb(500)`` (the detector the loop closer uses).
+Features: what the loop closer describes at run time: the frontend's corners
+(``vio.frontend.features.detect_features`` with the default ``FrontendConfig``, grid-bucketed
+FAST, up to 240 per image, standing in for the tracks) plus the ``LoopConfig().extra_corners``
+strongest other FAST corners (``vio.frontend.loop.extra_corners``), described by
+``vio.frontend.loop.describe`` (upright ORB, one pyramid level, 19 px patch).
 Vocabulary: hierarchical k-majority, branching 10, depth 4 (10^4 words), seed 0,
 10 iterations per node (``vio.frontend.vocabulary.train``).
 """
@@ -26,21 +30,23 @@ import argparse
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from vio.datasets.euroc import open_euroc
 from vio.datasets.scene import Scene
-from vio.frontend.loop import extract_orb, make_orb
+from vio.frontend.config import FrontendConfig
+from vio.frontend.features import detect_features
+from vio.frontend.loop import LoopConfig, describe, extra_corners, make_descriptor
 from vio.frontend.rectify import Rectifier
 from vio.frontend.vocabulary import DEFAULT_PATH, train
 
 ROOT = Path(__file__).resolve().parents[1]
 EUROC = ROOT.parent / "shared" / "data" / "euroc_v101_head"
 SCENE_SEEDS = (1001, 1002, 1003, 1004)
-VIEWS_PER_SCENE = 30
+VIEWS_PER_SCENE = 60
 TRAIN_SEED = 12345
 BRANCHING, DEPTH, ITERATIONS, KMEANS_SEED = 10, 4, 10, 0
-ORB_FEATURES = 500
 
 
 def _random_T_W_C(rng: np.random.Generator) -> np.ndarray:
@@ -71,20 +77,30 @@ def training_images() -> list[np.ndarray]:
     return images
 
 
+def describe_image(image: np.ndarray) -> np.ndarray:
+    """(N, 32) descriptors of one training image, as the loop closer makes them at a keyframe."""
+    lcfg = LoopConfig()
+    orb = make_descriptor(lcfg.descriptor_patch_px)
+    fast = cv2.FastFeatureDetector_create(lcfg.extra_fast_threshold, nonmaxSuppression=True)
+    tracks = detect_features(image, np.zeros((0, 2)), FrontendConfig())
+    uv = np.concatenate([tracks, extra_corners(fast, image, tracks, lcfg.extra_corners)])
+    return describe(orb, image, uv)[1]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=DEFAULT_PATH)
     args = ap.parse_args()
     t0 = time.perf_counter()
     images = training_images()
-    orb = make_orb(ORB_FEATURES)
-    descs = [d for d in (extract_orb(orb, im)[1] for im in images) if len(d)]
+    descs = [d for d in map(describe_image, images) if len(d)]
     t1 = time.perf_counter()
     print(f"{len(images)} images, {sum(len(d) for d in descs)} descriptors ({t1 - t0:.0f} s)")
     voc = train(descs, BRANCHING, DEPTH, seed=KMEANS_SEED, iterations=ITERATIONS, meta={
         "script": "benchmarks/train_vocabulary.py", "scene_seeds": list(SCENE_SEEDS),
         "views_per_scene": VIEWS_PER_SCENE, "pose_seed": TRAIN_SEED, "euroc_images": "euroc_v101_head cam0 (40)",
-        "orb_features": ORB_FEATURES})
+        "features": "frontend corners (FrontendConfig defaults) + LoopConfig().extra_corners other FAST corners, "
+                    "upright ORB (vio.frontend.loop.describe)"})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     voc.save(args.out)
     used = int((voc.idf > 0).sum())

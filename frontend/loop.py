@@ -1,24 +1,27 @@
 """Loop detection: appearance-based place recognition + geometric verification (OpenCV + numpy).
 
-At every keyframe :class:`LoopDetector` extracts ORB features in the rectified
-left image (and the rectified right image, for stereo depth of the left
-features: row-constrained descriptor matching, then sub-pixel zero-mean SSD block
-matching along the row, ``z = fx * b / disparity``),
-turns the left descriptors into a TF-IDF bag of words with the shipped
-:class:`~vio.frontend.vocabulary.Vocabulary`, and queries an inverted index of
-the earlier keyframes:
+At every keyframe :class:`LoopDetector` describes, with upright single-scale ORB
+descriptors in the rectified left image, the frontend's tracks and the
+``extra_corners`` strongest other FAST corners. The tracks are already
+stereo-matched by the frontend, so each one with a right match is a 3-D point
+(``z = fx * b / disparity``) without a second detection or a second stereo
+search (the design of VINS-Mono's loop closer: tracked features carry the 3-D
+points, extra corners widen the appearance). The descriptors become a TF-IDF bag
+of words with the shipped :class:`~vio.frontend.vocabulary.Vocabulary`, which
+queries an inverted index of the earlier keyframes:
 
 1. candidates: keyframes older than ``min_gap_s`` whose L1 BoW score
    (DBoW2: ``1 - |v/|v| - w/|w||_1 / 2``) is at least ``min_score`` and at least
    ``min_relative_score`` times the score of the query against the previous
    keyframe (the "expected" self-similarity); the best ``max_candidates`` are
    verified. The pose estimate is never used: recognition is by appearance only.
-2. verification: ratio-test descriptor matching query -> candidate features that
-   have stereo depth, ``cv2.solvePnPRansac`` (query pixels vs candidate 3-D
-   points), a minimum inlier count, a minimum image spread of the inliers
-   (grid cells) and a mean reprojection error check after refinement; then the
-   same in reverse (candidate pixels vs query 3-D points), and the two relative
-   poses must agree (a pose biased by poor depth on one side rarely does).
+2. verification: ratio-test matching of every query descriptor among the
+   candidate's 3-D points, PnP RANSAC (OpenCV's USAC), LM refinement, a minimum
+   inlier count, a minimum image spread of the inliers (grid cells) and a mean
+   reprojection error check; then the reverse direction (candidate pixels vs the
+   query's 3-D points, independent matches and depths) from the inverted pose,
+   and the two relative poses must agree (a pose biased by poor depth on one
+   side rarely does).
 3. temporal consistency: a verified match is accepted as a loop only when the
    previous ``consistency - 1`` keyframes also verified a match close in time to
    it (``consistency_window_s``), which suppresses one-off aliasing (repeated
@@ -40,7 +43,7 @@ import numpy as np
 from vio.errors import ConfigError
 from vio.frontend.vocabulary import DEFAULT_PATH, Vocabulary
 from vio.stats import summarize
-from vio.types import LoopConstraint, RectifiedStereoCamera
+from vio.types import FrameObservations, LoopConstraint, RectifiedStereoCamera
 
 
 @dataclass(frozen=True)
@@ -52,8 +55,10 @@ class LoopConfig:
         worker_thread: run detection in a worker thread, collected at the next keyframe
             (``vio.loopclosure``; deterministic).
         vocabulary: path of the vocabulary ``.npz`` ("" = the shipped one).
-        orb_features: ORB features per keyframe image.
-        orb_fast_threshold: FAST threshold of the ORB detector.
+        descriptor_patch_px: ORB patch size [px] (pixels closer to the border are not described).
+        extra_corners: strongest FAST corners added to the tracks for the bag of words and as
+            query pixels of the verification (they have no 3-D point).
+        extra_fast_threshold: FAST threshold of those corners.
         min_gap_s: keyframes younger than this [s] are never loop candidates.
         min_score: minimum BoW L1 score of a candidate.
         min_relative_score: minimum score relative to the score against the previous keyframe.
@@ -64,16 +69,14 @@ class LoopConfig:
         min_inlier_cells: minimum occupied cells of a 4 x 4 grid over the query image by the inliers.
         ransac_reprojection_px: PnP RANSAC inlier threshold [px].
         max_mean_reprojection_px: maximum mean inlier reprojection error after refinement [px].
-        stereo_refine_radius_px: search radius of the sub-pixel block-matching refinement of the
-            descriptor-matched disparity [px].
-        stereo_max_row_px: maximum row difference of a left/right ORB match in the rectified pair [px].
         min_depth_m, max_depth_m: depth range of stereo points [m].
         consistency: consecutive keyframes that must verify a consistent match (1: no check).
         consistency_window_s: how close in time [s] the matches of consecutive queries must be.
         max_pose_disagreement_m, max_pose_disagreement_deg: maximum disagreement of the forward
             (query pixels vs match points) and reverse PnP poses [m], [deg].
         min_loop_separation_kf: after an accepted loop, the next this many keyframes accept none
-            (they are still verified; fewer, well-spread loop factors).
+            (fewer, well-spread loop factors); only the last ``consistency - 1`` of them are
+            queried and verified (to start the consistency chain of the next loop).
         sigma_rot_rad, sigma_trans_m: loop constraint standard deviation at ``min_inliers`` inliers,
             scaled by ``sqrt(min_inliers / inliers)``.
     """
@@ -81,8 +84,9 @@ class LoopConfig:
     enabled: bool = True
     worker_thread: bool = True
     vocabulary: str = ""
-    orb_features: int = 500
-    orb_fast_threshold: int = 12
+    descriptor_patch_px: int = 19
+    extra_corners: int = 300
+    extra_fast_threshold: int = 20
     min_gap_s: float = 15.0
     min_score: float = 0.03
     min_relative_score: float = 0.3
@@ -93,8 +97,6 @@ class LoopConfig:
     min_inlier_cells: int = 5
     ransac_reprojection_px: float = 2.0
     max_mean_reprojection_px: float = 1.2
-    stereo_max_row_px: float = 1.5
-    stereo_refine_radius_px: int = 2
     min_depth_m: float = 0.3
     max_depth_m: float = 15.0
     consistency: int = 2
@@ -106,8 +108,10 @@ class LoopConfig:
     sigma_trans_m: float = 0.03
 
     def validated(self) -> "LoopConfig":
-        if self.orb_features < 50:
-            raise ConfigError("loop.orb_features must be >= 50")
+        if self.extra_corners < 0 or self.extra_fast_threshold < 1:
+            raise ConfigError("loop.extra_corners must be >= 0 and loop.extra_fast_threshold >= 1")
+        if not 7 <= self.descriptor_patch_px <= 63:
+            raise ConfigError("loop.descriptor_patch_px must be in [7, 63]")
         if self.min_inliers < 6:
             raise ConfigError("loop.min_inliers must be >= 6 (PnP)")
         if self.consistency < 1 or self.max_candidates < 1:
@@ -150,101 +154,123 @@ class LoopResult:
     ms: float = 0.0
 
 
-def extract_orb(orb: cv2.ORB, image: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """ORB on a uint8 image -> ((N, 2) float32 pixels [px], (N, 32) uint8 descriptors)."""
-    kps, desc = orb.detectAndCompute(image, mask)
-    if desc is None or not kps:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
-    return np.array([k.pt for k in kps], np.float32), desc
+def make_descriptor(patch_px: int = 19) -> cv2.ORB:
+    """The ORB descriptor extractor of loop closure (and of the vocabulary training).
+
+    Used through :func:`describe` only: descriptors are computed at given pixels, one
+    pyramid level, upright (angle 0), ``patch_px`` x ``patch_px`` patch.
+    """
+    return cv2.ORB_create(nfeatures=1, nlevels=1, edgeThreshold=patch_px, patchSize=patch_px)
 
 
-def refine_disparity(left: np.ndarray, right: np.ndarray, uv: np.ndarray, d0: np.ndarray, radius: int = 2,
-                     half: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel disparity by zero-mean SSD block matching along the rectified row.
+def describe(orb: cv2.ORB, image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Upright ORB descriptors at given pixels.
 
     Args:
-        left, right: rectified (H, W) uint8 images.
-        uv: (N, 2) left pixels [px] (rounded to the nearest pixel here).
-        d0: (N,) initial disparities [px] (e.g. from descriptor matching).
-        radius: integer search radius around ``round(d0)`` [px]; half: patch half size [px].
+        orb: from :func:`make_descriptor`; image: (H, W) uint8 rectified left image.
+        uv: (N, 2) pixels [px] (e.g. the frontend's tracks).
     Returns:
-        ((N, 2) the rounded left pixels the disparities refer to, (N,) disparities [px], NaN where
-        the patch leaves the image or the SSD minimum is on the search border).
+        ((M,) indices into ``uv`` of the pixels far enough from the border to be described,
+        (M, 32) uint8 descriptors).
     """
-    h, w = left.shape
-    n = len(uv)
-    xy = np.round(uv).astype(np.int64)
-    di = np.round(d0).astype(np.int64)
-    offs = np.arange(-radius, radius + 1)
-    x, y = xy[:, 0], xy[:, 1]
-    xr_min = x - di - radius - half
-    ok = (x - half >= 0) & (x + half < w) & (y - half >= 0) & (y + half < h) & (xr_min >= 0) \
-        & (x - di + radius + half < w)
-    out = np.full(n, np.nan)
-    if not ok.any():
-        return xy.astype(np.float64), out
-    k = np.flatnonzero(ok)
-    g = np.arange(-half, half + 1)
-    rows = (y[k, None] + g[None, :])[:, :, None]  # (K, P, 1)
-    cols_l = (x[k, None] + g[None, :])[:, None, :]  # (K, 1, P)
-    pl = left[rows, cols_l].astype(np.float32)  # (K, P, P)
-    pl -= pl.mean(axis=(1, 2), keepdims=True)
-    ssd = np.empty((len(k), len(offs)), np.float32)
-    for j, o in enumerate(offs):
-        cols_r = (x[k] - di[k] - o)[:, None, None] + g[None, None, :]
-        pr = right[rows, cols_r].astype(np.float32)
-        pr -= pr.mean(axis=(1, 2), keepdims=True)
-        ssd[:, j] = ((pl - pr) ** 2).sum(axis=(1, 2))
-    best = np.argmin(ssd, axis=1)
-    inner = (best > 0) & (best < len(offs) - 1)
-    r = np.arange(len(k))
-    b = np.clip(best, 1, len(offs) - 2)
-    c_m, c_0, c_p = ssd[r, b - 1], ssd[r, b], ssd[r, b + 1]
-    den = c_m - 2 * c_0 + c_p
-    frac = np.where(den > 0, 0.5 * (c_m - c_p) / np.where(den > 0, den, 1), 0.0)
-    d = di[k] + offs[b] + frac
-    out[k[inner]] = d[inner]
-    return xy.astype(np.float64), out
+    uv = np.asarray(uv, np.float32).reshape(-1, 2)
+    b = orb.getEdgeThreshold()
+    h, w = image.shape
+    # OpenCV drops pixels whose rounded position is within the border; filter (a bit more strictly) first
+    idx = np.flatnonzero((uv[:, 0] >= b) & (uv[:, 0] < w - b - 0.5) & (uv[:, 1] >= b) & (uv[:, 1] < h - b - 0.5))
+    if not len(idx):
+        return idx, np.zeros((0, 32), np.uint8)
+    kps, desc = orb.compute(image, cv2.KeyPoint.convert(uv[idx], float(orb.getPatchSize())))
+    if desc is None:
+        return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+    if len(kps) != len(idx):  # not expected: map the described keypoints back by position
+        where = {(float(x), float(y)): i for i, (x, y) in zip(idx.tolist(), uv[idx].tolist())}
+        idx = np.array([where[k.pt] for k in kps], np.int64)
+    return idx, desc
 
 
-def make_orb(n_features: int, fast_threshold: int = 12) -> cv2.ORB:
-    """The ORB detector used for loop closure (and for training the vocabulary)."""
-    return cv2.ORB_create(nfeatures=n_features, scaleFactor=1.2, nlevels=4, edgeThreshold=19,
-                          patchSize=19, fastThreshold=fast_threshold)
+def extra_corners(fast: cv2.FastFeatureDetector, image: np.ndarray, uv_tracks: np.ndarray, n: int,
+                  cell_px: int = 4) -> np.ndarray:
+    """The ``n`` strongest FAST corners of ``image`` that are not already tracks.
+
+    Args:
+        fast: a FAST detector (non-maximum suppression on); image: (H, W) uint8 rectified left image.
+        uv_tracks: (K, 2) track pixels [px]; a corner in the same ``cell_px`` square as a track is dropped.
+    Returns:
+        (M, 2) float32 pixels [px], M <= n, strongest first.
+    """
+    if n <= 0:
+        return np.zeros((0, 2), np.float32)
+    kps = fast.detect(image, None)
+    if not kps:
+        return np.zeros((0, 2), np.float32)
+    uv = cv2.KeyPoint.convert(kps).reshape(-1, 2)
+    resp = np.fromiter((k.response for k in kps), np.float32, len(kps))
+    h, w = image.shape
+    occupied = np.zeros((h // cell_px + 1, w // cell_px + 1), bool)
+    tq = np.clip(np.asarray(uv_tracks, np.float64).reshape(-1, 2) // cell_px, 0, None).astype(np.int64)
+    tq = tq[(tq[:, 0] < occupied.shape[1]) & (tq[:, 1] < occupied.shape[0])]
+    occupied[tq[:, 1], tq[:, 0]] = True
+    q = (uv // cell_px).astype(np.int64)
+    free = ~occupied[q[:, 1], q[:, 0]]
+    uv, resp = uv[free], resp[free]
+    order = np.argsort(-resp, kind="stable")[:n]
+    return uv[order]
 
 
 class InvertedIndex:
-    """Word -> keyframes posting lists with TF-IDF weights; L1 scoring (DBoW2)."""
+    """Word -> keyframes posting lists with TF-IDF weights; L1 scoring (DBoW2), vectorised.
 
-    def __init__(self, num_words: int) -> None:
-        self._post_kf: list[list[int]] = [[] for _ in range(num_words)]
-        self._post_w: list[list[float]] = [[] for _ in range(num_words)]
+    Entries (word, keyframe, weight) live in arrays sorted by word (looked up with
+    ``searchsorted``) plus a short unsorted tail of recent additions, merged into the sorted
+    part once it holds ``merge_entries`` entries, so a query costs O(matching entries) and an
+    addition O(1) amortised.
+    """
+
+    def __init__(self, num_words: int, merge_entries: int = 20000) -> None:
+        self._num_words = num_words
+        self._merge = merge_entries
+        self._w = np.zeros(0, np.int64)
+        self._kf = np.zeros(0, np.int64)
+        self._x = np.zeros(0)
+        self._tail: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._tail_len = 0
         self._n = 0
 
     def __len__(self) -> int:
         return self._n
 
     def add(self, kf: int, words: np.ndarray, weights: np.ndarray) -> None:
-        for w, x in zip(words.tolist(), weights.tolist()):
-            self._post_kf[w].append(kf)
-            self._post_w[w].append(x)
+        """Index keyframe ``kf``: (M,) word ids and their (M,) weights."""
+        words = np.asarray(words, np.int64)
+        self._tail.append((words, np.full(len(words), kf, np.int64), np.asarray(weights, np.float64)))
+        self._tail_len += len(words)
         self._n += 1
+        if self._tail_len >= self._merge:
+            w, k, x = (np.concatenate([a, *t]) for a, *t in zip((self._w, self._kf, self._x), *self._tail))
+            order = np.argsort(w, kind="stable")
+            self._w, self._kf, self._x = w[order], k[order], x[order]
+            self._tail, self._tail_len = [], 0
 
     def query(self, words: np.ndarray, weights: np.ndarray) -> dict[int, float]:
         """L1 scores in [0, 1] of every indexed keyframe sharing a word with the query."""
-        kfs: list[int] = []
-        wd: list[float] = []
-        wq: list[float] = []
-        for w, q in zip(words.tolist(), weights.tolist()):
-            post = self._post_kf[w]
-            if post:
-                kfs += post
-                wd += self._post_w[w]
-                wq += [q] * len(post)
-        if not kfs:
+        words = np.asarray(words, np.int64)
+        weights = np.asarray(weights, np.float64)
+        lo = np.searchsorted(self._w, words, "left")
+        cnt = np.searchsorted(self._w, words, "right") - lo
+        start = np.cumsum(cnt) - cnt
+        idx = np.arange(int(cnt.sum())) - np.repeat(start - lo, cnt)
+        kfs, wq, wd = [self._kf[idx]], [np.repeat(weights, cnt)], [self._x[idx]]
+        if self._tail:
+            tw, tk, tx = (np.concatenate(c) for c in zip(*self._tail))
+            dense = np.zeros(self._num_words)
+            dense[words] = weights
+            hit = dense[tw] != 0
+            kfs.append(tk[hit]), wq.append(dense[tw[hit]]), wd.append(tx[hit])
+        k, a, b = np.concatenate(kfs), np.concatenate(wq), np.concatenate(wd)
+        if not len(k):
             return {}
-        a, b = np.asarray(wq), np.asarray(wd)
-        uniq, inv = np.unique(np.asarray(kfs), return_inverse=True)
+        uniq, inv = np.unique(k, return_inverse=True)
         s = np.bincount(inv, weights=np.abs(a) + np.abs(b) - np.abs(a - b)) * 0.5
         return dict(zip(uniq.tolist(), s.tolist()))
 
@@ -273,7 +299,10 @@ class LoopDetector:
         self.cfg = (cfg or LoopConfig()).validated()
         self.camera = camera
         self.voc = vocabulary or Vocabulary.load(Path(self.cfg.vocabulary) if self.cfg.vocabulary else DEFAULT_PATH)
-        self._orb = make_orb(self.cfg.orb_features, self.cfg.orb_fast_threshold)
+        self._orb = make_descriptor(self.cfg.descriptor_patch_px)
+        self._fast = cv2.FastFeatureDetector_create(self.cfg.extra_fast_threshold, nonmaxSuppression=True)
+        self._d_min = camera.fx * camera.baseline_m / self.cfg.max_depth_m  # disparity range [px]
+        self._d_max = camera.fx * camera.baseline_m / self.cfg.min_depth_m
         self._K = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], np.float64)
         self._T_B_Rl = np.asarray(camera.T_B_Rl, np.float64)
         self._index = InvertedIndex(self.voc.num_words)
@@ -282,58 +311,48 @@ class LoopDetector:
         self._prev: KeyframeFeatures | None = None
         self._recent_matches: list[tuple[int, int]] = []  # (query kf, match t_ns) of the last verified queries
         self._last_loop_kf: int | None = None
-        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._seed = seed
         self.ms_extract: list[float] = []
         self.ms_query: list[float] = []
         self.ms_total: list[float] = []
+        self.ms_cpu: list[float] = []  # CPU time of the calling thread (excludes waiting for the CPU or the GIL)
         self.candidates = 0
         self.verified = 0
         self.rejected = 0
         self.rejections: dict[str, int] = {}
 
     # ------------------------------------------------------------------ features
-    def features(self, kf: int, t_ns: int, left: np.ndarray, right: np.ndarray | None) -> KeyframeFeatures:
-        """ORB features, stereo depth and bag of words of one keyframe (rectified uint8 images)."""
-        cfg, cam = self.cfg, self.camera
-        uv, desc = extract_orb(self._orb, left)
+    def features(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations) -> KeyframeFeatures:
+        """ORB descriptors at the keyframe's tracks and extra corners, the tracks' stereo points, the bag of words.
+
+        Args:
+            left: (H, W) uint8 rectified left image of the keyframe.
+            obs: the frontend's observations of that image (rectified pixels; ``uv_right`` NaN
+                where a track has no stereo match).
+        """
+        cam = self.camera
+        uv_l = obs.uv_left
+        extra = extra_corners(self._fast, left, uv_l, self.cfg.extra_corners)
+        uv_all = np.concatenate([uv_l, extra.astype(np.float64)])
+        idx, desc = describe(self._orb, left, uv_all)
+        uv = uv_all[idx]
+        is_track = idx < len(uv_l)
+        d = np.full(len(idx), np.nan)
+        d[is_track] = uv[is_track, 0] - obs.uv_right[idx[is_track], 0]
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(d) & (d >= self._d_min) & (d <= self._d_max)
         p = np.full((len(uv), 3), np.nan)
-        if right is not None and len(uv):
-            uv_r, desc_r = extract_orb(self._orb, right)
-            if len(uv_r):
-                d_min = cam.fx * cam.baseline_m / cfg.max_depth_m
-                d_max = cam.fx * cam.baseline_m / cfg.min_depth_m
-                disp = uv[:, None, 0] - uv_r[None, :, 0]
-                mask = ((np.abs(uv[:, None, 1] - uv_r[None, :, 1]) <= cfg.stereo_max_row_px)
-                        & (disp >= d_min) & (disp <= d_max)).astype(np.uint8)
-                knn = self._matcher.knnMatch(desc, desc_r, k=2, mask=mask)
-                li, d0 = [], []
-                for m in knn:
-                    if not m:
-                        continue
-                    best = m[0]
-                    if best.distance > cfg.max_hamming:
-                        continue
-                    if len(m) > 1 and best.distance > cfg.ratio_test * m[1].distance:
-                        continue
-                    li.append(best.queryIdx)
-                    d0.append(float(uv[best.queryIdx, 0] - uv_r[best.trainIdx, 0]))
-                if li:
-                    li_a = np.asarray(li)
-                    xy, d = refine_disparity(left, right, uv[li_a], np.asarray(d0), cfg.stereo_refine_radius_px)
-                    ok = np.isfinite(d) & (d >= d_min) & (d <= d_max)
-                    z = cam.fx * cam.baseline_m / d[ok]
-                    x, y = xy[ok, 0], xy[ok, 1]
-                    p[li_a[ok]] = np.stack([(x - cam.cx) * z / cam.fx, (y - cam.cy) * z / cam.fy, z], axis=1)
+        z = cam.fx * cam.baseline_m / d[ok]
+        p[ok] = np.stack([(uv[ok, 0] - cam.cx) * z / cam.fx, (uv[ok, 1] - cam.cy) * z / cam.fy, z], axis=1)
         words, weights = self.voc.bow(desc)
-        return KeyframeFeatures(kf, int(t_ns), uv, desc, p, words, weights)
+        return KeyframeFeatures(kf, int(t_ns), uv.astype(np.float32), desc, p, words, weights)
 
     # ------------------------------------------------------------------ main step
-    def process(self, kf: int, t_ns: int, left: np.ndarray, right: np.ndarray | None) -> LoopResult:
-        """Add keyframe ``kf`` and look for a loop to an older keyframe."""
-        tic = time.perf_counter()
+    def process(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations) -> LoopResult:
+        """Add keyframe ``kf`` (rectified left image + its frontend observations) and look for a loop."""
+        tic, cpu = time.perf_counter(), time.thread_time()
         cfg = self.cfg
-        f = self.features(kf, t_ns, left, right)
+        f = self.features(kf, t_ns, left, obs)
         t_feat = time.perf_counter()
         self.ms_extract.append((t_feat - tic) * 1e3)
         # keyframes old enough become candidates
@@ -348,11 +367,18 @@ class LoopDetector:
         toc = time.perf_counter()
         self.ms_query.append((toc - t_feat) * 1e3)
         self.ms_total.append((toc - tic) * 1e3)
+        self.ms_cpu.append((time.thread_time() - cpu) * 1e3)
         result.ms = (toc - tic) * 1e3
         return result
 
     def _detect(self, f: KeyframeFeatures) -> LoopResult:
         cfg = self.cfg
+        # right after an accepted loop no loop can be accepted: skip the query, except for the last
+        # keyframes of that gap, which start the temporal-consistency chain of the next loop
+        quiet_kf = cfg.min_loop_separation_kf - (cfg.consistency - 1)
+        if self._last_loop_kf is not None and f.kf - self._last_loop_kf <= quiet_kf:
+            self._recent_matches.clear()
+            return LoopResult(None, reason="too close to the last accepted loop")
         if not len(self._index) or not len(f.words):
             self._recent_matches.clear()
             return LoopResult(None, reason="no candidates")
@@ -400,17 +426,20 @@ class LoopDetector:
 
     # ------------------------------------------------------------------ verification
     def verify(self, q: KeyframeFeatures, m: KeyframeFeatures) -> tuple[np.ndarray | None, int, str]:
-        """PnP RANSAC both ways: query pixels vs match stereo points, and match pixels vs query points.
+        """PnP both ways: query pixels vs match stereo points, then match pixels vs query points.
 
-        The two relative poses must agree (``max_pose_disagreement_m`` / ``_deg``): a pose biased
-        by poor stereo depth on one side, or an aliased match, rarely survives both directions.
+        The forward pose comes from RANSAC; the reverse direction (independent descriptor
+        matches and the *query's* stereo depth) starts from the inverted forward pose and is
+        refined on its own inliers. The two relative poses must agree
+        (``max_pose_disagreement_m`` / ``_deg``): a pose biased by poor stereo depth on one
+        side, or an aliased match, rarely survives both directions.
         Returns (T_match_query (4, 4) body frame or None, inlier count, rejection reason).
         """
         cfg = self.cfg
         T_mq, n, why = self._pnp(q, m)
         if T_mq is None:
             return None, n, why
-        T_qm, n_back, why = self._pnp(m, q)
+        T_qm, n_back, why = self._pnp(m, q, guess_T_m_q=np.linalg.inv(T_mq))
         if T_qm is None:
             return None, n_back, "reverse PnP failed"
         D = T_mq @ T_qm
@@ -419,37 +448,51 @@ class LoopDetector:
             return None, n, "forward and reverse PnP disagree"
         return T_mq, min(n, n_back), "verified"
 
-    def _pnp(self, q: KeyframeFeatures, m: KeyframeFeatures) -> tuple[np.ndarray | None, int, str]:
-        """PnP RANSAC of ``q`` pixels against ``m`` stereo points -> (T_m_q body frame or None, inliers, reason)."""
+    def _matches(self, q: KeyframeFeatures, m: KeyframeFeatures) -> tuple[np.ndarray, np.ndarray]:
+        """Ratio-test matches of every ``q`` descriptor among ``m``'s stereo points.
+
+        Returns (q indices, m indices), best (smallest Hamming distance) first; one match per
+        stereo point (its best).
+        """
         cfg = self.cfg
-        has3d = np.isfinite(m.p_Rl[:, 2])
-        if has3d.sum() < cfg.min_inliers or len(q.desc) < cfg.min_inliers:
-            return None, 0, "too few stereo points"
-        idx3 = np.flatnonzero(has3d)
-        knn = self._matcher.knnMatch(q.desc, m.desc[idx3], k=2)
-        qi, mi = [], []
-        for mm in knn:
-            if len(mm) < 2:
-                continue
-            a, b = mm
-            if a.distance <= cfg.max_hamming and a.distance < cfg.ratio_test * b.distance:
-                qi.append(a.queryIdx)
-                mi.append(idx3[a.trainIdx])
+        idx3 = np.flatnonzero(np.isfinite(m.p_Rl[:, 2]))
+        if len(idx3) < max(cfg.min_inliers, 2) or len(q.desc) < cfg.min_inliers:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        dist, nn = cv2.batchDistance(q.desc, m.desc[idx3], cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+        good = (dist[:, 0] <= cfg.max_hamming) & (dist[:, 0] < cfg.ratio_test * dist[:, 1])
+        qi, mi, d = np.flatnonzero(good), idx3[nn[good, 0]], dist[good, 0]
+        order = np.argsort(d, kind="stable")
+        qi, mi = qi[order], mi[order]
+        _, first = np.unique(mi, return_index=True)  # one match per stereo point: its best
+        first.sort()
+        return qi[first], mi[first]
+
+    def _pnp(self, q: KeyframeFeatures, m: KeyframeFeatures, guess_T_m_q: np.ndarray | None = None
+             ) -> tuple[np.ndarray | None, int, str]:
+        """Pose of ``q``'s pixels against ``m``'s stereo points -> (T_m_q body frame or None, inliers, reason).
+
+        Without ``guess_T_m_q`` (4, 4) the pose comes from PnP RANSAC; with it, the matches
+        within ``2 * ransac_reprojection_px`` of their projection under the guess start the
+        refinement. Then: LM refinement, inliers, reprojection and image-spread checks.
+        """
+        cfg = self.cfg
+        qi, mi = self._matches(q, m)
         if len(qi) < cfg.min_inliers:
             return None, len(qi), "too few descriptor matches"
-        qi, mi = np.asarray(qi), np.asarray(mi)
-        # one match per candidate point (keep the first)
-        _, first = np.unique(mi, return_index=True)
-        qi, mi = qi[first], mi[first]
         obj = m.p_Rl[mi].astype(np.float64)
         img = q.uv[qi].astype(np.float64)
-        cv2.setRNGSeed(self._seed)
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            obj, img, self._K, None, iterationsCount=200, reprojectionError=cfg.ransac_reprojection_px,
-            confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-        if not ok or inl is None or len(inl) < cfg.min_inliers:
-            return None, 0 if inl is None else len(inl), "too few PnP inliers"
-        inl = inl.reshape(-1)
+        if guess_T_m_q is None:
+            ok, rvec, tvec, inl = self._ransac(obj, img)
+            if not ok or inl is None or len(inl) < cfg.min_inliers:
+                return None, 0 if inl is None else len(inl), "too few PnP inliers"
+            inl = inl.reshape(-1)
+        else:
+            T_Rq_Rm = np.linalg.inv(self._T_B_Rl) @ np.linalg.inv(guess_T_m_q) @ self._T_B_Rl
+            rvec, tvec = cv2.Rodrigues(T_Rq_Rm[:3, :3])[0], T_Rq_Rm[:3, 3].reshape(3, 1).copy()
+            proj, _ = cv2.projectPoints(obj, rvec, tvec, self._K, None)
+            inl = np.flatnonzero(np.linalg.norm(proj.reshape(-1, 2) - img, axis=1) < 2 * cfg.ransac_reprojection_px)
+            if len(inl) < cfg.min_inliers:
+                return None, len(inl), "too few PnP inliers"
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self._K, None, rvec, tvec)
         proj, _ = cv2.projectPoints(obj, rvec, tvec, self._K, None)
         err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
@@ -469,10 +512,30 @@ class LoopDetector:
         T_match_query = self._T_B_Rl @ T_Rm_Rq @ np.linalg.inv(self._T_B_Rl)
         return T_match_query, int(len(inl)), "verified"
 
+    def _ransac(self, obj: np.ndarray, img: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray | None]:
+        """OpenCV's USAC PnP (P3P samples, MSAC score, seeded): (ok, rvec, tvec, (K, 1) inlier indices).
+
+        Measured against ``SOLVEPNP_AP3P`` / ``EPNP`` RANSAC on the candidates of a semi-real V1_01
+        run: 2x faster at the same 200 iterations and more candidates reach the inlier minimum.
+        """
+        p = cv2.UsacParams()
+        p.maxIterations = 200
+        p.threshold = self.cfg.ransac_reprojection_px
+        p.confidence = 0.999
+        p.sampler = cv2.SAMPLING_UNIFORM
+        p.score = cv2.SCORE_METHOD_MSAC
+        p.loMethod = cv2.LOCAL_OPTIM_NULL
+        p.randomGeneratorState = self._seed
+        try:
+            ok, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, self._K, None, params=p)
+        except cv2.error:
+            return False, np.zeros(3), np.zeros(3), None
+        return bool(ok), rvec, tvec, inl
+
     # ------------------------------------------------------------------ statistics
     def stats(self) -> dict:
         """Counts and timings [ms] (JSON-serialisable)."""
         return {"keyframes": len(self._kfs), "queries_with_candidates": self.candidates,
                 "verified": self.verified, "rejected": self.rejected, "rejections": dict(self.rejections),
                 "ms_features": summarize(self.ms_extract), "ms_recognition_verification": summarize(self.ms_query),
-                "ms_total": summarize(self.ms_total)}
+                "ms_total": summarize(self.ms_total), "ms_total_cpu": summarize(self.ms_cpu)}

@@ -10,8 +10,11 @@ from scipy.spatial.transform import Rotation
 
 from vio.datasets.euroc import open_euroc
 from vio.datasets.scene import Scene
-from vio.frontend.loop import LoopConfig, LoopDetector
+from vio.frontend.config import FrontendConfig
+from vio.frontend.loop import LoopConfig, LoopDetector, describe, make_descriptor
 from vio.frontend.rectify import Rectifier
+from vio.frontend.tracker import StereoTracker
+from vio.types import FrameObservations, StereoFrame
 
 # camera looking along +x_W of a level body: z_C = x_W, x_C = -y_W, y_C = -z_W
 R_W_C_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -31,11 +34,14 @@ def _T_W_B(rig, x: float, y: float, yaw_deg: float) -> np.ndarray:
     return T_W_C @ np.linalg.inv(rig.left.T_B_C)
 
 
-def _stereo(world, T_W_B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    rig, rect, scene = world
-    left = rect.remap(scene.render(T_W_B @ rig.left.T_B_C, rig.left), 0)
-    right = rect.remap(scene.render(T_W_B @ rig.right.T_B_C, rig.right), 1)
-    return left, right
+def _stereo(world, T_W_B: np.ndarray) -> tuple[np.ndarray, FrameObservations]:
+    """Rectified left image and the frontend's observations of a rendered stereo pair at ``T_W_B``."""
+    rig, _, scene = world
+    frame = StereoFrame(0, 0, scene.render(T_W_B @ rig.left.T_B_C, rig.left),
+                        scene.render(T_W_B @ rig.right.T_B_C, rig.right))
+    tracker = StereoTracker(rig, FrontendConfig())
+    obs = tracker.track(frame)
+    return tracker.last_rectified[0], obs
 
 
 def _angle_deg(R: np.ndarray) -> float:
@@ -83,23 +89,82 @@ def test_a_place_never_seen_from_this_side_is_not_a_loop(world) -> None:
     assert r.loop is None
 
 
-def test_stereo_disparity_is_refined_to_sub_pixel_accuracy() -> None:
-    from vio.frontend.loop import refine_disparity
-
-    rng = np.random.default_rng(0)
+def test_descriptors_are_computed_at_the_given_pixels_and_skip_the_border() -> None:
     import cv2
 
-    left = cv2.GaussianBlur(rng.uniform(0, 255, (120, 200)).astype(np.float32), (0, 0), 1.5)
-    true_d = 12.3
-    # right image: the left shifted by true_d to the left (x_r = x_l - d), sub-pixel via remap
-    xs, ys = np.meshgrid(np.arange(200, dtype=np.float32), np.arange(120, dtype=np.float32))
-    right = cv2.remap(left, xs + true_d, ys, cv2.INTER_CUBIC)
-    left8, right8 = np.clip(left, 0, 255).astype(np.uint8), np.clip(right, 0, 255).astype(np.uint8)
-    uv = np.array([[60.0, 40.0], [90.0, 70.0], [120.0, 50.0]])
-    d0 = np.array([11.0, 13.0, 12.0])  # integer-ish initial guesses, off by up to 1.3 px
-    xy, d = refine_disparity(left8, right8, uv, d0)
-    assert np.all(np.abs(d0 - true_d) > 0.2)
-    assert np.allclose(d, true_d, atol=0.15)
-    # a patch leaving the image gives NaN
-    _, d_edge = refine_disparity(left8, right8, np.array([[2.0, 2.0]]), np.array([12.0]))
-    assert np.isnan(d_edge[0])
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (120, 200)).astype(np.float32), (0, 0), 1.5).astype(np.uint8)
+    orb = make_descriptor(19)
+    uv = np.array([[60.0, 40.0], [3.0, 50.0], [120.0, 70.0], [150.0, 115.0]])  # the 2nd and 4th are too near the border
+    idx, desc = describe(orb, img, uv)
+    assert idx.tolist() == [0, 2] and desc.shape == (2, 32) and desc.dtype == np.uint8
+    # the same patches moved by (7, 5) px give the same descriptors at the moved pixels
+    shifted = np.zeros_like(img)
+    shifted[5:, 7:] = img[:-5, :-7]
+    idx2, desc2 = describe(orb, shifted, uv[idx] + [7.0, 5.0])
+    assert idx2.tolist() == [0, 1] and np.array_equal(desc, desc2)
+    # and different patches give different descriptors
+    assert np.unpackbits(desc[0] ^ desc[1]).sum() > 40
+    assert describe(orb, img, np.zeros((0, 2)))[0].shape == (0,)
+
+
+def test_tracks_without_a_right_match_have_no_3d_point(world) -> None:
+    rig, rect, _ = world
+    det = LoopDetector(rect.camera, LoopConfig())
+    left, obs = _stereo(world, _T_W_B(rig, 0.0, 0.0, 0.0))
+    f = det.features(0, 0, left, obs)
+    assert len(f.uv) > 100 and np.isfinite(f.p_Rl[:, 2]).sum() > 100
+    mono = FrameObservations(obs.t_ns, obs.track_ids, obs.uv_left, np.full_like(obs.uv_right, np.nan))
+    g = det.features(0, 0, left, mono)
+    assert np.array_equal(g.desc, f.desc) and np.isnan(g.p_Rl).all()
+    # stereo points reproject onto their pixels
+    ok = np.isfinite(f.p_Rl[:, 2])
+    cam = rect.camera
+    u = cam.fx * f.p_Rl[ok, 0] / f.p_Rl[ok, 2] + cam.cx
+    assert np.allclose(u, f.uv[ok, 0], atol=1e-3)
+
+
+def test_the_inverted_index_scores_equal_the_direct_l1_score_across_merges() -> None:
+    from vio.frontend.loop import InvertedIndex, l1_score
+
+    rng = np.random.default_rng(3)
+    index = InvertedIndex(num_words=50, merge_entries=40)  # merges every few keyframes
+    bags = {}
+    for kf in range(30):
+        words = np.unique(rng.integers(0, 50, rng.integers(1, 15)))
+        w = rng.uniform(0.1, 1.0, len(words))
+        bags[kf] = (words, w / w.sum())
+        index.add(kf, *bags[kf])
+        qw = np.unique(rng.integers(0, 50, 10))
+        q = rng.uniform(0.1, 1.0, len(qw))
+        q /= q.sum()
+        scores = index.query(qw, q)
+        expected = {k: l1_score(qw, q, *b) for k, b in bags.items()}
+        assert set(scores) == {k for k, v in expected.items() if v > 0}
+        assert all(abs(scores[k] - expected[k]) < 1e-12 for k in scores)
+    assert len(index) == 30 and index.query(np.array([], np.int64), np.array([])) == {}
+
+
+def test_extra_corners_are_the_strongest_corners_away_from_the_tracks() -> None:
+    import cv2
+
+    from vio.frontend.loop import extra_corners
+
+    img = np.full((120, 160), 40, np.uint8)
+    for i, (x, y) in enumerate([(30, 30), (80, 30), (130, 30), (30, 90), (80, 90), (130, 90)]):
+        img[y:y + 12, x:x + 12] = 80 + 30 * i  # brighter squares give stronger corners
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    fast = cv2.FastFeatureDetector_create(12, nonmaxSuppression=True)
+    all_uv = extra_corners(fast, img, np.zeros((0, 2)), 1000)
+    assert len(all_uv) >= 6
+    top = extra_corners(fast, img, np.zeros((0, 2)), 3)
+    assert np.array_equal(top, all_uv[:3])
+    kps = fast.detect(img, None)
+    resp = {(round(k.pt[0]), round(k.pt[1])): k.response for k in kps}
+    r = [resp[(round(x), round(y))] for x, y in all_uv]
+    assert r == sorted(r, reverse=True)
+    # a track on a corner removes it (same 4 px cell)
+    tracks = all_uv[:1].astype(np.float64)
+    rest = extra_corners(fast, img, tracks, 1000)
+    assert len(rest) == len(all_uv) - 1 and not np.any(np.all(rest == all_uv[0], axis=1))
+    assert extra_corners(fast, img, tracks, 0).shape == (0, 2)

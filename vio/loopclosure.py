@@ -7,7 +7,7 @@ by the correction when a loop is accepted and is continuous otherwise. At the
 end, :meth:`LoopClosure.finish` re-optimises the graph over the final smoothed
 keyframes and corrects every frame (``posegraph.correct_trajectory``).
 
-With ``LoopConfig.worker_thread`` the detection of keyframe k (ORB, BoW query, PnP:
+With ``LoopConfig.worker_thread`` the detection of keyframe k (ORB descriptors, BoW query, PnP:
 OpenCV releases the GIL) runs in one worker thread while the odometry tracks the
 next frames; its result is collected, and the pose graph optimised, when keyframe
 k + 1 arrives (or at the end). Results are applied at that fixed point, so a run
@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 from vio.backend.posegraph import PoseGraphConfig, PoseGraphResult, correct_trajectory, optimize_pose_graph
 from vio.frontend.loop import LoopConfig, LoopDetector, LoopResult
 from vio.stats import summarize
-from vio.types import KeyframeState, LoopConstraint, RectifiedStereoCamera, Trajectory
+from vio.types import FrameObservations, KeyframeState, LoopConstraint, RectifiedStereoCamera, Trajectory
 
 
 class LoopClosure:
@@ -55,17 +55,19 @@ class LoopClosure:
         self._pending: tuple[int, Future] | None = None
         self.ms_wait: list[float] = []
 
-    def on_keyframe(self, kf: int, t_ns: int, left: np.ndarray, right: np.ndarray | None,
+    def on_keyframe(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations,
                     keyframe_poses: Callable[[], list[KeyframeState]]) -> LoopConstraint | None:
-        """Process keyframe ``kf`` (rectified uint8 images); optimise the pose graph if a loop is accepted.
+        """Process keyframe ``kf`` (rectified uint8 left image, its frontend observations).
+
+        Optimises the pose graph if a loop is accepted.
 
         ``keyframe_poses`` returns the current odometry keyframe states (all keyframes, index order).
         """
         self.kf_t_ns[kf] = int(t_ns)
         if self._executor is None:
-            return self._apply(kf, self.detector.process(kf, t_ns, left, right), keyframe_poses)
+            return self._apply(kf, self.detector.process(kf, t_ns, left, obs), keyframe_poses)
         loop = self.collect(keyframe_poses)
-        self._pending = (kf, self._executor.submit(self.detector.process, kf, t_ns, left, right))
+        self._pending = (kf, self._executor.submit(self.detector.process, kf, t_ns, left, obs))
         return loop
 
     def collect(self, keyframe_poses: Callable[[], list[KeyframeState]] | None = None) -> LoopConstraint | None:
