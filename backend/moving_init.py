@@ -37,10 +37,8 @@ logger = logging.getLogger("vio.backend.init")
 
 def stereo_points(camera: RectifiedStereoCamera, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
     """(N, 3) points in the rectified left camera [m] from (N, 2) rectified left/right pixels."""
-    d = uv_left[:, 0] - uv_right[:, 0]
-    z = camera.fx * camera.baseline_m / d
-    v = 0.5 * (uv_left[:, 1] + uv_right[:, 1])
-    return np.column_stack([(uv_left[:, 0] - camera.cx) * z / camera.fx, (v - camera.cy) * z / camera.fy, z])
+    v = 0.5 * (uv_left[:, 1] + uv_right[:, 1])  # the mean row of the two views
+    return camera.backproject(np.column_stack([uv_left[:, 0], v]), uv_left[:, 0] - uv_right[:, 0])
 
 
 def kabsch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:

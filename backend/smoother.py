@@ -650,11 +650,7 @@ class Smoother:
 
     def _triangulate_W(self, meas: np.ndarray, T_W_B: np.ndarray) -> np.ndarray:
         """(N, 3) world points from (N, 3) stereo measurements uL uR v and a body pose."""
-        c = self.camera
-        z = c.fx * c.baseline_m / (meas[:, 0] - meas[:, 1])
-        x = (meas[:, 0] - c.cx) * z / c.fx
-        y = (meas[:, 2] - c.cy) * z / c.fy
-        p_C = np.stack([x, y, z], axis=1)
+        p_C = self.camera.backproject(meas[:, [0, 2]], meas[:, 0] - meas[:, 1])
         T_W_C = T_W_B @ self._T_B_Rl
         return p_C @ T_W_C[:3, :3].T + T_W_C[:3, 3]
 

@@ -77,14 +77,17 @@ def training_images() -> list[np.ndarray]:
     return images
 
 
-def describe_image(image: np.ndarray) -> np.ndarray:
-    """(N, 32) descriptors of one training image, as the loop closer makes them at a keyframe."""
-    lcfg = LoopConfig()
+def describe_images(images: list[np.ndarray]) -> list[np.ndarray]:
+    """(N, 32) descriptors of each training image, as the loop closer makes them at a keyframe."""
+    lcfg, fcfg = LoopConfig(), FrontendConfig()
     orb = make_descriptor(lcfg.descriptor_patch_px)
     fast = cv2.FastFeatureDetector_create(lcfg.extra_fast_threshold, nonmaxSuppression=True)
-    tracks = detect_features(image, np.zeros((0, 2)), FrontendConfig())
-    uv = np.concatenate([tracks, extra_corners(fast, image, tracks, lcfg.extra_corners)])
-    return describe(orb, image, uv)[1]
+    out = []
+    for image in images:
+        tracks = detect_features(image, np.zeros((0, 2)), fcfg)
+        uv = np.concatenate([tracks, extra_corners(fast, image, tracks, lcfg.extra_corners)])
+        out.append(describe(orb, image, uv)[1])
+    return out
 
 
 def main() -> None:
@@ -93,7 +96,7 @@ def main() -> None:
     args = ap.parse_args()
     t0 = time.perf_counter()
     images = training_images()
-    descs = [d for d in map(describe_image, images) if len(d)]
+    descs = [d for d in describe_images(images) if len(d)]
     t1 = time.perf_counter()
     print(f"{len(images)} images, {sum(len(d) for d in descs)} descriptors ({t1 - t0:.0f} s)")
     voc = train(descs, BRANCHING, DEPTH, seed=KMEANS_SEED, iterations=ITERATIONS, meta={

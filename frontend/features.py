@@ -27,16 +27,23 @@ def _rank_within_group(groups: np.ndarray) -> np.ndarray:
     return rank
 
 
-def _fast_corners(image: np.ndarray, mask: np.ndarray, cfg: FrontendConfig, max_corners: int) -> np.ndarray:
-    """FAST corners, strongest first, thinned to one per ``min_distance_px`` square."""
-    fast = cv2.FastFeatureDetector_create(threshold=cfg.fast_threshold, nonmaxSuppression=True)
+def fast_strongest_first(fast: cv2.FastFeatureDetector, image: np.ndarray, mask: np.ndarray | None = None
+                         ) -> np.ndarray:
+    """(N, 2) float32 pixels [px] of the FAST corners of a (H, W) uint8 image, strongest response first."""
     kps = fast.detect(image, mask)
     if not kps:
         return np.zeros((0, 2), np.float32)
-    pts = np.array([k.pt for k in kps], dtype=np.float32)
-    resp = np.array([k.response for k in kps], dtype=np.float32)
-    order = np.argsort(-resp, kind="stable")
-    pts = pts[order]
+    pts = cv2.KeyPoint.convert(kps).reshape(-1, 2)
+    resp = np.fromiter((k.response for k in kps), np.float32, len(kps))
+    return pts[np.argsort(-resp, kind="stable")]
+
+
+def _fast_corners(image: np.ndarray, mask: np.ndarray, cfg: FrontendConfig, max_corners: int) -> np.ndarray:
+    """FAST corners, strongest first, thinned to one per ``min_distance_px`` square."""
+    fast = cv2.FastFeatureDetector_create(threshold=cfg.fast_threshold, nonmaxSuppression=True)
+    pts = fast_strongest_first(fast, image, mask)
+    if not len(pts):
+        return pts
     q = np.floor(pts / cfg.min_distance_px).astype(np.int64)
     key = q[:, 1] * 100003 + q[:, 0]
     _, first = np.unique(key, return_index=True)

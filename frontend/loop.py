@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 
 from vio.errors import ConfigError
+from vio.frontend.features import fast_strongest_first
 from vio.frontend.vocabulary import DEFAULT_PATH, Vocabulary
 from vio.stats import summarize
 from vio.types import FrameObservations, LoopConstraint, RectifiedStereoCamera
@@ -201,21 +202,14 @@ def extra_corners(fast: cv2.FastFeatureDetector, image: np.ndarray, uv_tracks: n
     """
     if n <= 0:
         return np.zeros((0, 2), np.float32)
-    kps = fast.detect(image, None)
-    if not kps:
-        return np.zeros((0, 2), np.float32)
-    uv = cv2.KeyPoint.convert(kps).reshape(-1, 2)
-    resp = np.fromiter((k.response for k in kps), np.float32, len(kps))
+    uv = fast_strongest_first(fast, image)
     h, w = image.shape
     occupied = np.zeros((h // cell_px + 1, w // cell_px + 1), bool)
     tq = np.clip(np.asarray(uv_tracks, np.float64).reshape(-1, 2) // cell_px, 0, None).astype(np.int64)
     tq = tq[(tq[:, 0] < occupied.shape[1]) & (tq[:, 1] < occupied.shape[0])]
     occupied[tq[:, 1], tq[:, 0]] = True
     q = (uv // cell_px).astype(np.int64)
-    free = ~occupied[q[:, 1], q[:, 0]]
-    uv, resp = uv[free], resp[free]
-    order = np.argsort(-resp, kind="stable")[:n]
-    return uv[order]
+    return uv[~occupied[q[:, 1], q[:, 0]]][:n]
 
 
 class InvertedIndex:
@@ -330,7 +324,6 @@ class LoopDetector:
             obs: the frontend's observations of that image (rectified pixels; ``uv_right`` NaN
                 where a track has no stereo match).
         """
-        cam = self.camera
         uv_l = obs.uv_left
         extra = extra_corners(self._fast, left, uv_l, self.cfg.extra_corners)
         uv_all = np.concatenate([uv_l, extra.astype(np.float64)])
@@ -342,8 +335,7 @@ class LoopDetector:
         with np.errstate(invalid="ignore"):
             ok = np.isfinite(d) & (d >= self._d_min) & (d <= self._d_max)
         p = np.full((len(uv), 3), np.nan)
-        z = cam.fx * cam.baseline_m / d[ok]
-        p[ok] = np.stack([(uv[ok, 0] - cam.cx) * z / cam.fx, (uv[ok, 1] - cam.cy) * z / cam.fy, z], axis=1)
+        p[ok] = self.camera.backproject(uv[ok], d[ok])
         words, weights = self.voc.bow(desc)
         return KeyframeFeatures(kf, int(t_ns), uv.astype(np.float32), desc, p, words, weights)
 

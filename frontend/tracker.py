@@ -74,8 +74,7 @@ class StereoTracker:
         self._n_keyframes = 0
         self._status_counts = {s.value: 0 for s in TrackingStatus}
         self.last_decision: KeyframeDecision | None = None
-        # the last rectified (left, right) images; right is None on frames without stereo matching
-        self.last_rectified: tuple[np.ndarray, np.ndarray | None] | None = None
+        self.last_left: np.ndarray | None = None  # the last rectified left image (loop closure describes it)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -119,7 +118,7 @@ class StereoTracker:
         if frame.right.shape != frame.left.shape:
             raise VioError(f"frontend: left {frame.left.shape} and right {frame.right.shape} images differ in size")
         left = self._rectifier.remap(frame.left, 0)
-        self.last_rectified = (left, None)
+        self.last_left = left
         lap("remap")
         stats_left = mean_std(left) if cfg.gain_compensation else None
 
@@ -190,7 +189,6 @@ class StereoTracker:
         if decision.is_keyframe or not cfg.stereo_on_keyframes_only:
             t_remap = time.perf_counter()
             right = self._rectifier.remap(frame.right, 1)  # only needed here
-            self.last_rectified = (left, right)
             right_remap_ms = (time.perf_counter() - t_remap) * 1e3
             known = np.isfinite(disp)
             # new features start at the median disparity of the matched ones, else at the geometric-mean depth
@@ -208,7 +206,7 @@ class StereoTracker:
             disp = np.where(matched, uv[:, 0] - uv_right[:, 0], disp)
             # this frame becomes the PnP reference: its stereo points, pose identity
             p_ref = np.full((n, 3), np.nan)
-            p_ref[matched] = self._points_3d(uv[matched], disp[matched])
+            p_ref[matched] = self.camera.backproject(uv[matched], disp[matched])
             self._T_prev_ref = np.eye(4)
         lap("stereo")
         ms["stereo"] -= right_remap_ms
@@ -232,13 +230,6 @@ class StereoTracker:
         )
 
     # ------------------------------------------------------------------ helpers
-    def _points_3d(self, uv: np.ndarray, disp: np.ndarray) -> np.ndarray:
-        """(N, 2) rectified left pixels + (N,) disparities [px] -> (N, 3) points in the rectified left camera [m]."""
-        cam = self.camera
-        z = cam.fx * cam.baseline_m / disp
-        x = (uv[:, 0] - cam.cx) * z / cam.fx
-        y = (uv[:, 1] - cam.cy) * z / cam.fy
-        return np.stack([x, y, z], axis=1)
 
     def _reject(self, uv_prev: np.ndarray, uv_cur: np.ndarray, p_ref: np.ndarray, R_cur_prev: np.ndarray | None
                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:

@@ -89,8 +89,7 @@ class Pipeline:
                 estimate = smoother.add_frame(obs)           # FrameEstimate, None while initialising
             if estimate is not None and loop is not None and estimate.is_keyframe:
                 with clock("loop"):
-                    loop.on_keyframe(estimate.kf_index, estimate.t_ns, tracker.last_rectified[0], obs,
-                                     smoother.keyframes)             # rectified left image + its tracks
+                    loop.on_keyframe(estimate.kf_index, estimate.t_ns, tracker.last_left, obs, smoother.keyframes)
             if estimate is not None:
                 online.append(estimate.t_ns, estimate.T_W_B if loop is None else loop.to_map(estimate.T_W_B))
             tracks.append(len(obs))

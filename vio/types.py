@@ -203,6 +203,12 @@ class RectifiedStereoCamera:
         if not (self.baseline_m > 0 and self.fx > 0 and self.fy > 0):
             raise VioError("rectified stereo camera: baseline and focal lengths must be positive")
 
+    def backproject(self, uv: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+        """Stereo points: (N, 2) rectified left pixels [px] and (N,) disparities ``u_left - u_right``
+        [px] -> (N, 3) points in the rectified left camera [m]."""
+        z = self.fx * self.baseline_m / disparity
+        return np.stack([(uv[:, 0] - self.cx) * z / self.fx, (uv[:, 1] - self.cy) * z / self.fy, z], axis=1)
+
 
 @dataclass(frozen=True)
 class StereoRig:
