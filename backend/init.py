@@ -1,4 +1,4 @@
-"""Static-start initialisation from the IMU.
+"""Initialisation: the static start from the IMU, and the choice between it and the moving start.
 
 While the body stands still the accelerometer reads the reaction to gravity,
 ``f_B = R_W_B^T (0, 0, g)``: its direction gives roll and pitch (yaw is
@@ -7,20 +7,26 @@ bias and the velocity is 0. The accelerometer bias cannot be separated from
 gravity here and starts at 0.
 
 The moving start (stereo-only relative poses, then gravity/velocity/bias
-alignment) lives in :mod:`vio.backend.moving_init`.
+alignment) lives in :mod:`vio.backend.moving_init`; :class:`Initializer` runs
+whichever the ``InitMode`` asks for (both in ``AUTO``: the first to succeed wins),
+logs why it is still waiting and gives up after ``timeout_s``.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vio.errors import InitError
-from vio.types import ImuBatch
+from vio.types import FrameObservations, ImuBatch
 
-from .config import StaticInitConfig
+from .config import InitMode, StaticInitConfig
+
+if TYPE_CHECKING:  # moving_init imports this module
+    from .moving_init import MovingInitializer
 
 logger = logging.getLogger("vio.backend.init")
 
@@ -217,3 +223,64 @@ class StaticInitializer:
             bias_gyro=gyro_mean.copy(), window_start_ns=int(w0), acc_std_m_s2=acc_std,
             gyro_norm_rad_s=gyro_norm,
         )
+
+
+class Initializer:
+    """Finds the first state per ``InitMode`` from the IMU and the frontend's keyframes.
+
+    Args:
+        mode: static only, moving only, or both (``AUTO``: the first to succeed).
+        static: the standstill detector (also consulted, without its timeout, in ``AUTO``).
+        moving: the moving-start aligner (None in ``STATIC`` mode).
+        timeout_s: give up (``InitError``) after this much frame time without a state [s].
+    """
+
+    def __init__(self, mode: InitMode, static: StaticInitializer, moving: MovingInitializer | None,
+                 timeout_s: float) -> None:
+        if moving is None and mode is not InitMode.STATIC:
+            raise ValueError(f"init mode {mode.value} needs a moving-start initializer")
+        self.mode = mode
+        self.static = static
+        self.moving = moving
+        self.timeout_s = timeout_s
+        self.wait_reason = "no frame yet"
+        self._t_first_frame: int | None = None
+        self._last_wait_log: int | None = None
+
+    def add_imu(self, batch: ImuBatch) -> None:
+        """IMU samples (body frame) since the previous frame."""
+        self.static.add_imu(batch)
+        if self.moving is not None:
+            self.moving.add_imu(batch)
+
+    def try_initialize(self, obs: FrameObservations) -> InitialState | None:
+        """The initial state at this frame, or None (``wait_reason`` says why); InitError after the timeout."""
+        t = int(obs.t_ns)
+        mode = self.mode
+        if self._t_first_frame is None:
+            self._t_first_frame = t
+        state = None
+        if mode is InitMode.STATIC:
+            state = self.static.try_initialize(t)  # logs its reasons, raises InitError on timeout
+            self.wait_reason = self.static.last_reason
+            return state
+        if mode is InitMode.AUTO:
+            try:
+                state = self.static.try_initialize(t)
+            except InitError:
+                state = None
+        if state is None and obs.is_keyframe:
+            state = self.moving.add_keyframe(obs)
+        if state is not None:
+            return state
+        reason = self.moving.last_reason
+        if mode is InitMode.AUTO:
+            reason = f"{self.static.last_reason}; {reason}"
+        self.wait_reason = reason
+        if self._last_wait_log is None or t - self._last_wait_log >= 1_000_000_000:
+            logger.info("initialisation waiting: %s", reason)
+            self._last_wait_log = t
+        if (t - self._t_first_frame) * 1e-9 > self.timeout_s:
+            raise InitError(f"no initialisation within {self.timeout_s:.1f} s ({reason}); the sequence "
+                            "needs a standstill or textured, well-excited motion at its start")
+        return None

@@ -83,7 +83,7 @@ class MovingInitializer:
         with np.errstate(invalid="ignore"):
             d = obs.uv_left[:, 0] - obs.uv_right[:, 0]
             ok = np.isfinite(obs.uv_right).all(axis=1) & (d >= self.cfg.min_disparity_px)
-            ok &= np.abs(obs.uv_left[:, 1] - obs.uv_right[:, 1]) <= 2.0
+            ok &= np.abs(obs.uv_left[:, 1] - obs.uv_right[:, 1]) <= self.cfg.max_row_diff_px
         return obs.track_ids[ok], np.flatnonzero(ok)
 
     def add_keyframe(self, obs: FrameObservations) -> InitialState | None:

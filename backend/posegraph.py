@@ -5,9 +5,11 @@ Nodes ``X(k)`` are keyframe body poses ``T_map_B``. Factors:
 * a tight prior on the first keyframe (the map frame is the odometry frame at the start),
 * ``BetweenFactorPose3`` between consecutive keyframes with the VIO relative pose
   ``T_odom_Bk^-1 T_odom_Bk+1`` and a covariance that grows with the distance and the
-  rotation angle travelled (:class:`PoseGraphConfig`),
+  rotation angle travelled (:class:`PoseGraphConfig`); the edges across a long tracking loss
+  or a smoother reset (``weak_edges``, :mod:`vio.recovery`) get the caller's loose sigmas, so a
+  loop across the loss, not the dead reckoning, places the keyframes after it,
 * one ``BetweenFactorPose3(X(match), X(query), T_match_query)`` per loop closure, with
-  the loop's covariance.
+  the loop's covariance (``PoseGraphConfig.default_loop_*`` when it has none).
 
 Outlier loops are handled by GTSAM's graduated non-convexity (``GncLMOptimizer`` with a
 truncated least squares loss; the prior and odometry factors are known inliers): a loop
@@ -15,68 +17,27 @@ whose residual stays above the chi-square threshold of ``inlier_probability`` ge
 0 and does not move the trajectory. ``RobustMode.HUBER`` (a Huber kernel on the loops,
 plain Levenberg-Marquardt) and ``RobustMode.NONE`` exist for comparison.
 
-Tangent order is GTSAM's (rotation, translation), body frame.
+Tangent order is GTSAM's (rotation, translation), body frame. ``PoseGraphConfig`` and
+``RobustMode`` live in :mod:`vio.backend.config` (imported here for callers).
 """
 
 from __future__ import annotations
 
-import enum
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from vio.errors import ConfigError, EstimatorError
+from vio.errors import EstimatorError
 from vio.types import LoopConstraint, Trajectory
 
+from .config import PoseGraphConfig, RobustMode
 
-class RobustMode(enum.Enum):
-    """How loop-closure outliers are handled."""
-
-    GNC_TLS = "gnc_tls"
-    HUBER = "huber"
-    NONE = "none"
-
-
-@dataclass(frozen=True)
-class PoseGraphConfig:
-    """Pose-graph parameters.
-
-    Attributes:
-        odom_rot_sigma_rad: rotation std of every odometry edge [rad] ...
-        odom_rot_sigma_per_rad: ... plus this times the edge's rotation angle.
-        odom_trans_sigma_m: translation std of every odometry edge [m] ...
-        odom_trans_sigma_per_m: ... plus this times the edge's length.
-        prior_sigma: std of the prior on the first keyframe (rad and m).
-        robust: outlier handling of loop factors.
-        inlier_probability: GNC-TLS inlier threshold as a chi-square probability (6 dof).
-        huber_k: Huber threshold (whitened units) for ``RobustMode.HUBER``.
-        max_iterations: Levenberg-Marquardt iterations (per GNC step).
-        online_min_keyframes: online, the graph is re-optimised when a loop is accepted and at
-            least this many keyframes passed since the last optimisation (loops accepted in
-            between wait for the next one; the final optimisation takes all).
-    """
-
-    odom_rot_sigma_rad: float = 0.001
-    odom_rot_sigma_per_rad: float = 0.02
-    odom_trans_sigma_m: float = 0.002
-    odom_trans_sigma_per_m: float = 0.02
-    prior_sigma: float = 1e-6
-    robust: RobustMode = RobustMode.GNC_TLS
-    inlier_probability: float = 0.99
-    huber_k: float = 1.345
-    max_iterations: int = 100
-    online_min_keyframes: int = 10
-
-    def validated(self) -> "PoseGraphConfig":
-        if min(self.odom_rot_sigma_rad, self.odom_trans_sigma_m, self.prior_sigma) <= 0:
-            raise ConfigError("posegraph: sigmas must be > 0")
-        if not 0 < self.inlier_probability < 1:
-            raise ConfigError("posegraph.inlier_probability must be in (0, 1)")
-        return self
+__all__ = ["PoseGraphConfig", "PoseGraphResult", "RobustMode", "correct_trajectory", "odometry_sigmas",
+           "optimize_pose_graph"]
 
 
 @dataclass(frozen=True)
@@ -111,7 +72,8 @@ def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, cfg: PoseGraphConfig) -> n
 
 
 def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequence[LoopConstraint],
-                        cfg: PoseGraphConfig | None = None, initial: np.ndarray | None = None) -> PoseGraphResult:
+                        cfg: PoseGraphConfig | None = None, initial: np.ndarray | None = None,
+                        weak_edges: Mapping[int, np.ndarray] | None = None) -> PoseGraphResult:
     """Optimise the keyframe pose graph.
 
     Args:
@@ -119,10 +81,12 @@ def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequ
         loops: loop constraints between keyframe indices in [0, N).
         cfg: parameters.
         initial: optional (N, 4, 4) initial guess (default: the odometry poses).
+        weak_edges: odometry edge k (keyframe k -> k + 1) -> its (6,) std (rot [rad], trans [m])
+            in place of :func:`odometry_sigmas`.
     Returns:
         :class:`PoseGraphResult` in the map frame (= the odometry frame at keyframe 0).
     """
-    cfg = (cfg or PoseGraphConfig()).validated()
+    cfg = cfg or PoseGraphConfig()
     T = np.asarray(T_odom_B, np.float64).reshape(-1, 4, 4)
     n = len(T)
     tic = time.perf_counter()
@@ -139,11 +103,12 @@ def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequ
     graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(init[0]), gtsam.noiseModel.Isotropic.Sigma(6, cfg.prior_sigma)))
     for k in range(n - 1):
         rel = gtsam.Pose3(np.linalg.inv(T[k]) @ T[k + 1])
-        noise = gtsam.noiseModel.Diagonal.Sigmas(odometry_sigmas(T[k], T[k + 1], cfg))
-        graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), rel, noise))
+        sig = weak_edges[k] if weak_edges and k in weak_edges else odometry_sigmas(T[k], T[k + 1], cfg)
+        graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), rel, gtsam.noiseModel.Diagonal.Sigmas(sig)))
     n_known = graph.size()
     for lc in loops:
-        cov = lc.covariance if lc.covariance is not None else np.diag([1e-4] * 3 + [1e-3] * 3)
+        cov = lc.covariance if lc.covariance is not None else np.diag(
+            [cfg.default_loop_rot_var_rad2] * 3 + [cfg.default_loop_trans_var_m2] * 3)
         noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, np.float64))
         if cfg.robust is RobustMode.HUBER:
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k), noise)

@@ -16,7 +16,13 @@ long tracks and tripled the drift.
 
 from __future__ import annotations
 
+import re
+
 import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from .config import PriorConfig
 
 
 class FixedLagWindow:
@@ -41,9 +47,55 @@ class FixedLagWindow:
         """One more iSAM2 step without new factors."""
         self.fls.update()
 
+    def marginal_covariance(self, key: int) -> np.ndarray:
+        """(d, d) marginal covariance of ``key`` in the current window (tangent order of its type;
+        ``Pose3``: rotation then translation, body frame)."""
+        return np.asarray(self.fls.marginalCovariance(key))
+
     def estimate(self) -> gtsam.Values:
         return self.fls.calculateEstimate()
 
     def size(self) -> int:
         """Number of variables in the window."""
         return int(self.fls.getLinearizationPoint().size())
+
+
+class Diverged(RuntimeError):
+    """The update succeeded but the new state is implausible (treated like a solver failure)."""
+
+
+def describe_key(key: int) -> str:
+    """Human-readable GTSAM key (``x12``, ``l305``) or the raw integer."""
+    try:
+        return str(gtsam.Symbol(key).string())
+    except Exception:  # noqa: BLE001 - a key that is not a Symbol
+        return str(key)
+
+
+def offending_key(err: Exception) -> str | None:
+    """The variable a GTSAM exception message names (decoded), if any."""
+    msg = str(err)
+    m = re.search(r"Symbol:\s*([A-Za-z]\d+)", msg) or re.search(r"variable\s+'?([A-Za-z]\d+)'?", msg)
+    if m:
+        return m.group(1)
+    m = re.search(r"(\d{6,})", msg)
+    if m:
+        return describe_key(int(m.group(1)))
+    return None
+
+
+def prior_graph(k: int, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias, pc: PriorConfig,
+                inflation: float) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """Priors (``pc`` sigmas times ``inflation``) and values for the state of keyframe ``k`` (a window's anchor)."""
+    graph = gtsam.NonlinearFactorGraph()
+    pose_sig = np.r_[np.full(3, pc.rot_sigma_rad), np.full(3, pc.pos_sigma_m)] * inflation
+    graph.add(gtsam.PriorFactorPose3(X(k), nav.pose(), gtsam.noiseModel.Diagonal.Sigmas(pose_sig)))
+    graph.add(gtsam.PriorFactorVector(V(k), np.asarray(nav.velocity()),
+                                      gtsam.noiseModel.Isotropic.Sigma(3, pc.vel_sigma_m_s * inflation)))
+    bias_sig = np.r_[np.full(3, pc.bias_acc_sigma_m_s2), np.full(3, pc.bias_gyro_sigma_rad_s)]
+    graph.add(gtsam.PriorFactorConstantBias(B(k), bias, gtsam.noiseModel.Diagonal.Sigmas(bias_sig)))
+    values = gtsam.Values()
+    values.insert(X(k), nav.pose())
+    values.insert(V(k), np.asarray(nav.velocity()))
+    values.insert(B(k), bias)
+    return graph, values

@@ -6,6 +6,15 @@ trajectory. Both sides do the same work: association, SE(3) Umeyama alignment,
 ATE translation + rotation, RPE (1 frame and 1 m, consecutive) translation +
 rotation. Ours additionally computes the 5 segment lengths. Also times the
 plots + report folder for V1_01 and the 100k case.
+
+``--processes [--run RUN_DIR]`` instead times what a user waits for: the
+readers on 100k poses (TUM, EuRoC csv, KITTI), and whole processes, ``vio
+eval --align se3 --delta 1 --delta-unit m --no-plots`` (with and without
+``--no-segments``) against ``evo_ape tum
+GT EST -a`` + ``evo_rpe tum GT EST -a --delta 1 --delta_unit m
+--pairs_from_reference`` on a 100k-pose TUM pair, ``vio eval RUN_DIR`` with and
+without its report against evo on the same files, and ``vio --help``. Each
+figure is the minimum of ``--repeat`` runs, wall and CPU (user + system).
 """
 
 from __future__ import annotations
@@ -17,7 +26,9 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import copy  # noqa: E402
+import json  # noqa: E402
 import logging  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -94,11 +105,92 @@ def _report_time(res) -> float:
         return time.perf_counter() - t0
 
 
+def _best(fn, repeat: int) -> tuple[float, float]:
+    """(min wall [s], min CPU [s]) of ``repeat`` calls of ``fn`` in this process."""
+    walls, cpus = [], []
+    for _ in range(repeat):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - w)
+        cpus.append(time.process_time() - c)
+    return min(walls), min(cpus)
+
+
+def _best_process(cmd: list[str], repeat: int) -> tuple[float, float]:
+    """(min wall [s], min CPU of the child, user + system [s]) of ``repeat`` runs of ``cmd``."""
+    import resource
+    import subprocess
+
+    walls, cpus = [], []
+    for _ in range(repeat):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        w = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        walls.append(time.perf_counter() - w)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+    return min(walls), min(cpus)
+
+
+def processes(n: int, repeat: int, run_dir: Path | None) -> None:
+    """Readers and whole processes, as a user runs them (see the module docstring)."""
+    from vio.datasets.trajectory_io import read_euroc_csv, read_kitti, read_tum, write_euroc_csv, write_kitti, write_tum
+
+    bindir = Path(sys.executable).parent
+    vio_cmd, ape, rpe = str(bindir / "vio"), str(bindir / "evo_ape"), str(bindir / "evo_rpe")
+    print(f"load average {os.getloadavg()[0]:.2f}; each figure: min of {repeat}, wall / CPU [s]")
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        gt, est = synthetic(n)
+        write_tum(d / "gt.txt", gt)
+        write_tum(d / "est.txt", est)
+        write_euroc_csv(d / "gt.csv", gt)
+        write_kitti(d / "gt.kitti", gt, times_path=d / "times.txt")
+        for name, fn in [("TUM", lambda: read_tum(d / "gt.txt")), ("EuRoC csv", lambda: read_euroc_csv(d / "gt.csv")),
+                         ("KITTI", lambda: read_kitti(d / "gt.kitti")),
+                         ("KITTI + times", lambda: read_kitti(d / "gt.kitti", d / "times.txt"))]:
+            w, c = _best(fn, repeat)
+            print(f"read {name:<20} {n:6d} poses   {w:7.3f} / {c:7.3f}")
+        gt_s, est_s = str(d / "gt.txt"), str(d / "est.txt")
+        cmd = [vio_cmd, "-q", "eval", "--gt", gt_s, "--est", est_s, "--align", "se3", "--delta", "1", "--delta-unit",
+               "m", "--no-plots", "--out", str(d / "rep")]
+        ours = _best_process(cmd, repeat)
+        bare = _best_process(cmd + ["--no-segments"], repeat)
+        evo_a = _best_process([ape, "tum", gt_s, est_s, "-a"], repeat)
+        evo_r = _best_process([rpe, "tum", gt_s, est_s, "-a", "--delta", "1", "--delta_unit", "m",
+                               "--pairs_from_reference"], repeat)
+        evo_w, evo_c = evo_a[0] + evo_r[0], evo_a[1] + evo_r[1]
+        print(f"vio eval --no-plots      {n:6d} poses   {ours[0]:7.3f} / {ours[1]:7.3f}   (+ 5 segment lengths)")
+        print(f"  ... --no-segments      {n:6d} poses   {bare[0]:7.3f} / {bare[1]:7.3f}")
+        print(f"evo_ape + evo_rpe        {n:6d} poses   {evo_w:7.3f} / {evo_c:7.3f}   "
+              f"(evo / vio: wall {evo_w / ours[0]:.1f}x, CPU {evo_c / ours[1]:.1f}x; "
+              f"without segments {evo_w / bare[0]:.1f}x, {evo_c / bare[1]:.1f}x)")
+        if run_dir is not None:
+            stats = json.loads((run_dir / "stats.json").read_text())
+            gt_csv = Path(stats["dataset"]) / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+            n_run = sum(1 for line in (run_dir / "trajectory.txt").open() if not line.startswith("#"))
+            base = [vio_cmd, "-q", "eval", str(run_dir), "--out", str(d / "rep_run")]
+            for label, cmd in [("vio eval RUN --no-plots", base + ["--no-plots"]), ("vio eval RUN (report)", base),
+                               ("evo_ape euroc -a", [ape, "euroc", str(gt_csv), str(run_dir / "trajectory.txt"), "-a"]),
+                               ("evo_rpe euroc -a", [rpe, "euroc", str(gt_csv), str(run_dir / "trajectory.txt"), "-a",
+                                                     "--delta", "1", "--delta_unit", "m", "--pairs_from_reference"])]:
+                w, c = _best_process(cmd, repeat)
+                print(f"{label:<24} {n_run:6d} poses   {w:7.3f} / {c:7.3f}")
+    w, c = _best_process([vio_cmd, "--help"], repeat)
+    print(f"vio --help                             {w:7.3f} / {c:7.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--no-evo-100k", action="store_true", help="skip evo on the 100k case (slow)")
     ap.add_argument("-n", type=int, default=100_000, help="poses of the synthetic case")
+    ap.add_argument("--processes", action="store_true", help="time readers and whole processes instead")
+    ap.add_argument("--run", type=Path, default=None, metavar="RUN_DIR", help="with --processes: a `vio run` folder")
+    ap.add_argument("--repeat", type=int, default=5, help="with --processes: runs per figure (the minimum is shown)")
     args = ap.parse_args()
+    if args.processes:
+        processes(args.n, args.repeat, args.run)
+        return
     logging.getLogger("evo").setLevel(logging.ERROR)
     logging.getLogger("vio").setLevel(logging.ERROR)
     from evo.tools import file_interface as fi

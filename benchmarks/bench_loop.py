@@ -4,7 +4,7 @@
 (``--datasets DIR``: use ``DIR/NAME`` when it exists instead of generating; each run folder
 ``OUT/NAME`` already holding a ``stats.json`` is re-evaluated, not re-run).
 
-Sequences (generated once and cached by ``vio.commands.demo.synth_cached``):
+Sequences (generated once and cached by ``vio.sequences.synth_cached``):
 
 * ``loop-90-seedS``: ``vio synth --loop --seconds 90 --seed S`` (closed path flown repeatedly),
 * ``semireal-v101-145``: the real V1_01 ground truth (145 s, revisits its area) rendered in a
@@ -43,11 +43,6 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
-V101_GT = SHARED / "reference_trajectories" / "V1_01_groundtruth_tum.txt"
-V101_IMU = SHARED / "euroc_v101_head" / "mav0" / "imu0" / "data.csv"
-
 SEQUENCES = {
     "loop-90-seed0": dict(seconds=90.0, seed=0, loop=True),
     "loop-90-seed1": dict(seconds=90.0, seed=1, loop=True),
@@ -72,7 +67,7 @@ def repeated_texture_dataset(seconds: float, seed: int) -> Path:
     texture is its own top-left ``TILE_M`` x ``TILE_M`` patch tiled (the checker markers painted
     afterwards still break the symmetry a little, like real posters would).
     """
-    from vio.commands.demo import cache_dir
+    from vio.sequences import cache_dir
     from vio.datasets import scene as scene_mod
     from vio.datasets.synthetic import SynthConfig, generate
 
@@ -98,12 +93,13 @@ def repeated_texture_dataset(seconds: float, seed: int) -> Path:
 
 
 def dataset(spec: dict) -> Path:
-    from vio.commands.demo import synth_cached
+    from vio.sequences import find_shared, synth_cached, v101_paths
 
     if spec.get("repeated"):
         return repeated_texture_dataset(spec["seconds"], spec["seed"])
     if spec.get("semi"):
-        return synth_cached(spec["seconds"], spec["seed"], trajectory_tum=V101_GT, imu_csv=V101_IMU)
+        v101_gt, v101_imu = v101_paths(find_shared(None))
+        return synth_cached(spec["seconds"], spec["seed"], trajectory_tum=v101_gt, imu_csv=v101_imu)
     return synth_cached(spec["seconds"], spec["seed"], loop=spec.get("loop", False))
 
 

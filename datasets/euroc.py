@@ -7,6 +7,7 @@ Layout (exactly as EuRoC ships it; ``ROOT`` or ``ROOT/mav0`` may be given)::
     ROOT/mav0/imu0/{data.csv, sensor.yaml}
     ROOT/mav0/state_groundtruth_estimate0/{data.csv, sensor.yaml}   (optional)
     ROOT/mav0/vicon0/{data.csv, sensor.yaml}                        (optional)
+    ROOT/mav0/mocap0/{data.csv, sensor.yaml}                        (optional; TUM-VI's IMU pose)
 
 Everything is checked at :func:`open_euroc` time except image decoding, which
 is lazy (a 20-minute sequence is never read into memory): files are only
@@ -19,13 +20,15 @@ line); problems that can be tolerated are recorded in
 Frames: vio's body frame B is the IMU. Camera extrinsics are EuRoC's ``T_BS``
 (camera -> body); if ``imu0/sensor.yaml`` has a ``T_BS`` other than identity,
 cameras and ground truth are re-expressed in the IMU frame (with a warning).
-Ground truth from ``state_groundtruth_estimate0`` (or ``vicon0``) is moved to the
+Ground truth from ``state_groundtruth_estimate0`` (else ``vicon0``, else TUM-VI's ``mocap0``) is moved to the
 body frame with that folder's ``T_BS``: ``T_W_B = T_W_S @ inv(T_BS)``.
 
-Policies (the user checklist, items 1-12):
+Policies for bad or surprising input (each one is a one-line error or a warning naming the file):
 
-* Timestamps: int64 ns. Decreasing -> error. Exact duplicates -> warning, the
-  later row is dropped (IMU rows closer than ``IMU_NEAR_DUPLICATE_NS`` too).
+* Timestamps: int64 ns. Decreasing -> error, except IMU rows that are only a little
+  out of order (each step back shorter than ``imu_stream.IMU_MAX_REORDER_NS``): sorted, with a
+  warning. Exact duplicates -> warning, the later row is dropped (IMU rows closer
+  than ``IMU_NEAR_DUPLICATE_NS`` too).
 * Time unit: a stream whose median step only makes sense in s/ms/us is an
   error that states both interpretations; decimal stamps ('1403715273.26') and
   a header declaring another unit ('#timestamp [us]') too.
@@ -34,9 +37,14 @@ Policies (the user checklist, items 1-12):
 * Images: listed but missing -> error at open; empty/corrupt/unreadable or a
   size other than the calibration's -> error when decoded (the first and last
   image of each camera are size-checked from their PNG header at open).
-* IMU must cover the paired frame span (error showing both ranges); NaN/inf ->
-  error; gaps (> max(5 x median step, 10 ms)) and dropped frames (> 1.5 x
-  median step) -> warnings with positions; rate below 100 Hz -> warning.
+* IMU: no ``imu0`` folder -> warning, the sequence has no IMU (``has_imu`` False,
+  ``imu_noise`` None: the estimator runs stereo-only). An IMU that starts after the
+  first frame or ends before the last -> warning (those frames are posed by
+  vision); one that does not overlap the frames at all -> error showing both
+  ranges. NaN/inf -> error; gaps (> max(5 x median step, 10 ms)) and dropped
+  frames (> 1.5 x median step) -> warnings with positions; rate below 100 Hz ->
+  warning. :meth:`EurocSequence.frames_with_imu` never interpolates across a gap:
+  a frame interval touching one gets only the real samples in it (or None).
 * Units at rest (lowest-motion 1 s window): |mean acc| near 1 -> error
   ("looks like g"): running on it would diverge, and scaling is the user's
   decision; |mean acc| far from 9.81 m/s^2 otherwise -> warning; gyro values
@@ -55,17 +63,17 @@ from pathlib import Path
 
 import numpy as np
 
+from vio.datasets.imu_stream import IMU_MAX_REORDER_NS, imu_between, imu_gap_threshold_ns, sort_small_reorders
 from vio.datasets.sensor_yaml import read_body_T_BS, read_camera_yaml, read_imu_yaml
 from vio.datasets.table import Table, float_columns, int_ns_column, read_table, seconds_to_ns
 from vio.errors import DatasetError, VioError
 from vio.types import ImuBatch, ImuNoise, StereoFrame, StereoRig, Trajectory
 from vio.warnings import warn
 
-__all__ = ["EurocSequence", "Gap", "StreamStats", "open_euroc", "find_mav0", "load_gray_image"]
+__all__ = ["EurocSequence", "Gap", "IMU_MAX_REORDER_NS", "StreamStats", "open_euroc", "find_mav0", "load_gray_image"]
 
 GRAVITY_M_S2 = 9.81
 IMU_MIN_RATE_HZ = 100.0
-IMU_GAP_MIN_NS = 10_000_000  # IMU steps longer than max(5 x median, this) are gaps
 IMU_NEAR_DUPLICATE_NS = 1_000_000  # IMU steps shorter than min(this, median / 5) are near-duplicates
 FRAME_DROP_FACTOR = 1.5  # frame steps longer than this x median are dropped frames
 MAX_LISTED = 5  # positions named in one warning
@@ -129,13 +137,13 @@ class EurocSequence:
     Attributes:
         root: the folder that contains ``mav0``.
         rig: cam0 (left) / cam1 (right) calibration; ``T_B_C`` from each ``T_BS``.
-        imu: the whole IMU stream in the body (= IMU) frame.
-        imu_noise: continuous-time noise densities from imu0/sensor.yaml.
+        imu: the whole IMU stream in the body (= IMU) frame (empty without ``imu0``).
+        imu_noise: continuous-time noise densities from imu0/sensor.yaml (None without ``imu0``).
         frame_t_ns: (N,) int64 sorted timestamps of the paired stereo frames [ns].
         ground_truth: body-frame poses (``frame == "B"``) or None.
         ground_truth_source: the file the ground truth came from, or None.
         warnings: every tolerated problem, one line each.
-        cam_stats, imu_stats: per-stream findings (rates, duplicates, gaps).
+        cam_stats, imu_stats: per-stream findings (rates, duplicates, gaps); ``imu_stats`` None without ``imu0``.
         unpaired_t_ns: (stamps only in cam0, stamps only in cam1), each (K,) int64.
         frame_gaps: dropped-frame gaps of the paired stream (index = paired frame after the gap,
             row = its cam0 data.csv line).
@@ -146,13 +154,13 @@ class EurocSequence:
     root: Path
     rig: StereoRig
     imu: ImuBatch
-    imu_noise: ImuNoise
+    imu_noise: ImuNoise | None
     frame_t_ns: np.ndarray
     ground_truth: Trajectory | None
     ground_truth_source: Path | None
     warnings: list[str]
     cam_stats: tuple[StreamStats, StreamStats]
-    imu_stats: StreamStats
+    imu_stats: StreamStats | None
     unpaired_t_ns: tuple[np.ndarray, np.ndarray]
     frame_gaps: tuple[Gap, ...]
     cam_files: tuple[tuple[str, ...], tuple[str, ...]] = field(repr=False)
@@ -170,6 +178,11 @@ class EurocSequence:
 
     def __len__(self) -> int:
         return len(self.frame_t_ns)
+
+    @property
+    def has_imu(self) -> bool:
+        """Whether the folder has an IMU stream (without one the estimator runs stereo-only)."""
+        return self.imu_noise is not None and len(self.imu) > 0
 
     @property
     def duration_s(self) -> float:
@@ -220,10 +233,16 @@ class EurocSequence:
     def frames_with_imu(
         self, start_s: float = 0.0, seconds: float | None = None
     ) -> Iterator[tuple[StereoFrame, ImuBatch | None]]:
-        """Frames with the IMU batch covering [t_prev_frame, t_frame] (ends interpolated); None first."""
+        """Frames with the IMU batch covering [t_prev_frame, t_frame] (ends interpolated); None first.
+
+        Where the IMU has a gap (:attr:`StreamStats.gaps`) or does not reach, nothing is
+        interpolated across it: the batch holds only the real samples of the interval
+        (None if there are none), so the estimator sees the hole.
+        """
+        gap_ns = imu_gap_threshold_ns(self.imu.t_ns) if self.has_imu else 0.0
         prev: int | None = None
         for frame in self.frames(start_s, seconds):
-            batch = None if prev is None else self.imu.slice(prev, frame.t_ns)
+            batch = None if prev is None or not self.has_imu else imu_between(self.imu, prev, frame.t_ns, gap_ns)
             prev = frame.t_ns
             yield frame, batch
 
@@ -368,7 +387,7 @@ def _require(path: Path, what: str) -> Path:
 
 
 def _check_time_unit(table: Table, t_ns: np.ndarray, nominal_hz: float, stream: str) -> None:
-    """Error if the stamps only make sense in another unit than ns (checklist item 4)."""
+    """Error if the stamps only make sense in another unit than ns (s, ms or us stamps read as ns)."""
     if len(t_ns) < 3:
         return
     dt = np.diff(t_ns)
@@ -536,21 +555,24 @@ def _read_imu(folder: Path, noise: ImuNoise, warnings: list[str]) -> tuple[ImuBa
     table = read_table(csv, 7)
     t_all = _parse_stamps(table, noise.rate_hz, "imu0")
     values = float_columns(table, slice(1, 7))  # NaN/inf -> error with count and first row
-    med_raw = float(np.median(np.diff(t_all))) if len(t_all) > 1 else 0.0
+    order = sort_small_reorders(table, t_all, "imu0", warnings)
+    t_sorted = t_all[order]
+    med_raw = float(np.median(np.diff(t_sorted))) if len(t_sorted) > 1 else 0.0
     near = int(min(IMU_NEAR_DUPLICATE_NS, med_raw / 5)) if med_raw > 0 else 0
-    keep = _clean_order(table, t_all, "imu0", warnings, near_ns=max(near, 1))
+    keep = order[_clean_order(table, t_sorted, "imu0", warnings, near_ns=max(near, 1))]
     t = t_all[keep]
     rows = table.line_numbers[keep]
     gyro, acc = values[keep, 0:3], values[keep, 3:6]
     med = _median_dt(t)
-    gaps = _gaps(t, rows, max(5 * med, IMU_GAP_MIN_NS)) if len(t) > 2 else ()
+    gap_ns = imu_gap_threshold_ns(t)
+    gaps = _gaps(t, rows, gap_ns) if len(t) > 2 else ()
     rate = 1e9 / med if med > 0 else float("nan")
     stats = StreamStats(
         path=csv, rows=len(table), kept=len(t), duplicates=len(table) - len(t), t0_ns=int(t[0]), t1_ns=int(t[-1]),
         median_dt_ns=med, rate_hz=rate, nominal_rate_hz=noise.rate_hz, gaps=gaps,
     )
     if gaps:
-        msg = f"{csv}: {len(gaps)} IMU gap(s) longer than {max(5 * med, IMU_GAP_MIN_NS) / 1e6:.1f} ms: {_gap_text(gaps)}"
+        msg = f"{csv}: {len(gaps)} IMU gap(s) longer than {gap_ns / 1e6:.1f} ms: {_gap_text(gaps)}"
         warnings.append(msg)
         warn(msg)
     if rate < IMU_MIN_RATE_HZ:
@@ -562,7 +584,7 @@ def _read_imu(folder: Path, noise: ImuNoise, warnings: list[str]) -> tuple[ImuBa
 
 
 def _check_units(csv: Path, t: np.ndarray, gyro: np.ndarray, acc: np.ndarray, rows: np.ndarray, warnings: list[str]) -> None:
-    """Units sanity at rest: acceleration in g, gyro in deg/s (checklist item 11)."""
+    """Units sanity at rest: acceleration in g (an error: running on it would diverge), gyro in deg/s (a warning)."""
     n = len(t)
     if n < 2:
         return
@@ -606,6 +628,24 @@ def _check_units(csv: Path, t: np.ndarray, gyro: np.ndarray, acc: np.ndarray, ro
         warn(msg)
 
 
+def _check_imu_span(imu: ImuBatch, csv: Path, frames_t_ns: np.ndarray, warnings: list[str]) -> None:
+    """No overlap with the frames -> error (a clock problem); partial cover -> a warning naming how much is missing."""
+    t0, t1 = int(frames_t_ns[0]), int(frames_t_ns[-1])
+    i0, i1 = int(imu.t_ns[0]), int(imu.t_ns[-1])
+    span = f"IMU {_fmt_t(i0)} .. {_fmt_t(i1)}, stereo frames {_fmt_t(t0)} .. {_fmt_t(t1)}"
+    if i0 >= t1 or i1 <= t0:
+        raise DatasetError(csv, f"IMU does not cover the image time span at all: {span}; check clocks/time offsets")
+    parts = []
+    if i0 > t0:
+        parts.append(f"starts {(i0 - t0) * 1e-9:.3f} s after the first frame")
+    if i1 < t1:
+        parts.append(f"ends {(t1 - i1) * 1e-9:.3f} s before the last frame")
+    if parts:
+        msg = f"{csv}: the IMU {' and '.join(parts)} ({span}); frames without IMU are posed by vision"
+        warnings.append(msg)
+        warn(msg)
+
+
 def _read_ground_truth(mav0: Path, gt_tum: Path | None, warnings: list[str]) -> tuple[Trajectory | None, Path | None]:
     from vio.datasets import trajectory_io
 
@@ -614,7 +654,7 @@ def _read_ground_truth(mav0: Path, gt_tum: Path | None, warnings: list[str]) -> 
         if not path.is_file():
             raise DatasetError(path, "ground-truth TUM file not found")
         return trajectory_io.read_tum(path, "B"), path
-    for name in ("state_groundtruth_estimate0", "vicon0"):
+    for name in ("state_groundtruth_estimate0", "vicon0", "mocap0"):
         folder = mav0 / name
         csv = folder / "data.csv"
         if not csv.is_file():
@@ -648,8 +688,13 @@ def open_euroc(root: str | Path, *, gt_tum: str | Path | None = None) -> EurocSe
     """
     mav0 = find_mav0(root)
     warnings: list[str] = []
-    for name in ("cam0", "cam1", "imu0"):
+    for name in ("cam0", "cam1"):
         _require(mav0 / name, "folder")
+    has_imu = (mav0 / "imu0").is_dir()
+    if not has_imu:
+        msg = f"{mav0 / 'imu0'}: folder not found; no IMU, the estimator runs stereo-only (world = first body pose)"
+        warnings.append(msg)
+        warn(msg)
     left = read_camera_yaml(mav0 / "cam0" / "sensor.yaml")
     right = read_camera_yaml(mav0 / "cam1" / "sensor.yaml")
     if (left.width, left.height) != (right.width, right.height):
@@ -657,14 +702,14 @@ def open_euroc(root: str | Path, *, gt_tum: str | Path | None = None) -> EurocSe
             mav0 / "cam1" / "sensor.yaml",
             f"resolution {right.width}x{right.height} differs from cam0's {left.width}x{left.height}",
         )
-    noise = read_imu_yaml(mav0 / "imu0" / "sensor.yaml")
-    T_B_I = np.asarray(noise.T_B_S)
+    noise = read_imu_yaml(mav0 / "imu0" / "sensor.yaml") if has_imu else None
+    T_B_I = np.asarray(noise.T_B_S) if noise is not None else np.eye(4)
     if not np.allclose(T_B_I, np.eye(4), atol=1e-12):
         # vio's body frame is the IMU: re-express the cameras (and below the ground truth) in it.
         T_I_B = np.linalg.inv(T_B_I)
         left = replace(left, T_B_C=T_I_B @ left.T_B_C)
         right = replace(right, T_B_C=T_I_B @ right.T_B_C)
-        noise = replace(noise, T_B_S=np.eye(4))
+        noise = replace(noise, T_B_S=np.eye(4)) if noise is not None else None
         msg = (
             f"{mav0 / 'imu0' / 'sensor.yaml'}: T_BS is not identity; camera extrinsics and ground truth are "
             "re-expressed in the IMU frame (vio's body frame is the IMU)"
@@ -718,13 +763,11 @@ def open_euroc(root: str | Path, *, gt_tum: str | Path | None = None) -> EurocSe
         for f in dict.fromkeys((files[0], files[-1])):
             _check_header_size(mav0 / f"cam{k}" / "data" / f, (left.width, left.height), calib)
 
-    imu, imu_stats = _read_imu(mav0 / "imu0", noise, warnings)
-    if imu.t_ns[0] > paired[0] or imu.t_ns[-1] < paired[-1]:
-        raise DatasetError(
-            imu_stats.path,
-            f"IMU does not cover the image time span: IMU {_fmt_t(imu.t_ns[0])} .. {_fmt_t(imu.t_ns[-1])}, "
-            f"stereo frames {_fmt_t(paired[0])} .. {_fmt_t(paired[-1])}; check clocks/time offsets",
-        )
+    if noise is not None:
+        imu, imu_stats = _read_imu(mav0 / "imu0", noise, warnings)
+        _check_imu_span(imu, imu_stats.path, paired, warnings)
+    else:
+        imu, imu_stats = ImuBatch(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))), None
 
     gt, gt_src = _read_ground_truth(mav0, Path(gt_tum) if gt_tum is not None else None, warnings)
     if gt is not None and gt_tum is None and not np.allclose(T_B_I, np.eye(4), atol=1e-12):

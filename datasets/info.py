@@ -85,9 +85,11 @@ def summarize(seq: EurocSequence) -> dict[str, Any]:
     only0, only1 = seq.unpaired_t_ns
     rig = seq.rig
     n = seq.imu_noise
-    imu = _stream(seq.imu_stats)
-    imu["starts_before_first_frame_s"] = (int(t[0]) - seq.imu_stats.t0_ns) * 1e-9
-    imu["ends_after_last_frame_s"] = (seq.imu_stats.t1_ns - int(t[-1])) * 1e-9
+    imu = None  # no IMU stream: the estimator runs stereo-only
+    if seq.imu_stats is not None:
+        imu = _stream(seq.imu_stats)
+        imu["starts_before_first_frame_s"] = (int(t[0]) - seq.imu_stats.t0_ns) * 1e-9
+        imu["ends_after_last_frame_s"] = (seq.imu_stats.t1_ns - int(t[-1])) * 1e-9
     frame_rate = 1e9 / float(np.median(np.diff(t))) if len(t) > 1 else float("nan")
     out: dict[str, Any] = {
         "dataset": str(seq.root),
@@ -109,7 +111,7 @@ def summarize(seq: EurocSequence) -> dict[str, Any]:
             "cam1": _camera(rig.right),
             "baseline_m": rig.baseline_m,
             "p_C0_C1_m": [float(v) for v in rig.T_Cl_Cr[:3, 3]],
-            "imu_noise": {
+            "imu_noise": None if n is None else {
                 "gyro_noise_density": n.gyro_noise_density,
                 "gyro_random_walk": n.gyro_random_walk,
                 "acc_noise_density": n.acc_noise_density,
@@ -164,11 +166,18 @@ def format_info(summary: dict[str, Any]) -> str:
     lines += [
         f"  dropped    {_gaps_text(fr['dropped'])}",
         f"image size   {s['image_size'][0]}x{s['image_size'][1]} px",
-        f"imu          {imu['kept']} samples ({imu['rows']} rows, {imu['duplicates_dropped']} duplicates dropped), "
-        f"{imu['duration_s']:.3f} s at {imu['rate_hz']} Hz (nominal {imu['nominal_rate_hz']:g} Hz)",
-        f"  span       starts {imu['starts_before_first_frame_s']:.3f} s before the first frame, "
-        f"ends {imu['ends_after_last_frame_s']:.3f} s after the last",
-        f"  gaps       {_gaps_text(imu['gaps'])}",
+    ]
+    if imu is None:
+        lines.append("imu          none (no imu0 folder: `vio run` is stereo-only)")
+    else:
+        lines += [
+            f"imu          {imu['kept']} samples ({imu['rows']} rows, {imu['duplicates_dropped']} duplicates dropped), "
+            f"{imu['duration_s']:.3f} s at {imu['rate_hz']} Hz (nominal {imu['nominal_rate_hz']:g} Hz)",
+            f"  span       starts {imu['starts_before_first_frame_s']:.3f} s before the first frame, "
+            f"ends {imu['ends_after_last_frame_s']:.3f} s after the last",
+            f"  gaps       {_gaps_text(imu['gaps'])}",
+        ]
+    lines += [
         "calibration",
     ]
     for cam in ("cam0", "cam1"):
@@ -180,8 +189,8 @@ def format_info(summary: dict[str, Any]) -> str:
             f"             position in body {_vec(c['p_B_C_m'])} m, optical axis in body {_vec(c['optical_axis_in_B'], 3)}",
         ]
     n = cal["imu_noise"]
-    lines += [
-        f"  stereo     baseline {cal['baseline_m']:.4f} m, cam1 in cam0 {_vec(cal['p_C0_C1_m'])} m",
+    lines.append(f"  stereo     baseline {cal['baseline_m']:.4f} m, cam1 in cam0 {_vec(cal['p_C0_C1_m'])} m")
+    lines += [] if n is None else [
         f"  imu noise  gyro {n['gyro_noise_density']:.4g} rad/s/sqrt(Hz), gyro walk {n['gyro_random_walk']:.4g} rad/s^2/sqrt(Hz), "
         f"acc {n['acc_noise_density']:.4g} m/s^2/sqrt(Hz), acc walk {n['acc_random_walk']:.4g} m/s^3/sqrt(Hz)",
     ]

@@ -345,6 +345,12 @@ class Scene:
         boxes = _place_boxes(rng, lo, hi, None, 6, avoid_xy=p_W[:, :2])
         return cls(lo, hi, boxes, seed=seed, texel_m=texel_m)
 
+    def surface_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """The exact geometry as triangles (:func:`vio.datasets.scene_mesh.box_room_mesh`, W, metres)."""
+        from vio.datasets.scene_mesh import box_room_mesh
+
+        return box_room_mesh(self.room_lo, self.room_hi, self.boxes)
+
     # ------------------------------------------------------------------ queries
     def sample_points(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, 3) points [m] in W uniformly on the visible surfaces (room inside, box outsides).
@@ -714,18 +720,18 @@ def _rays_for_intrinsics(key: tuple) -> tuple[np.ndarray, np.ndarray, tuple[floa
     camera = CameraModel(W, H, fx, fy, cx, cy, model, dist)
     uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     uv = np.stack([uu.ravel(), vv.ravel()], 1)
-    xy = camera.undistort_points(uv)
-    rays = np.hstack([xy, np.ones((len(xy), 1))])
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    rays = rays.reshape(H, W, 3)
+    rays = camera.unproject(uv).reshape(H, W, 3)  # fisheye: also the rays at and past 90 degrees off-axis
     # Angular pixel size: geometric mean of the angles to the right and lower neighbours.
     ax = np.arccos(np.clip(np.sum(rays[:, 1:] * rays[:, :-1], -1), -1, 1))
     ay = np.arccos(np.clip(np.sum(rays[1:] * rays[:-1], -1), -1, 1))
     ax = np.concatenate([ax, ax[:, -1:]], 1)
     ay = np.concatenate([ay, ay[-1:]], 0)
     pix = np.sqrt(ax * ay).astype(np.float32)
-    xyg = xy.reshape(H, W, 2)
-    fov = (float(xyg[..., 0].min()), float(xyg[..., 0].max()), float(xyg[..., 1].min()), float(xyg[..., 1].max()))
+    if rays[..., 2].min() > 0.1:
+        xyg = rays[..., :2] / rays[..., 2:3]
+        fov = (float(xyg[..., 0].min()), float(xyg[..., 0].max()), float(xyg[..., 1].min()), float(xyg[..., 1].max()))
+    else:  # a lens seeing ~85 degrees off-axis or more has no useful normalised-plane box: test boxes everywhere
+        fov = None
     rays = rays.astype(np.float32)
     rays.setflags(write=False)
     pix.setflags(write=False)

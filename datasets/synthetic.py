@@ -42,6 +42,8 @@ import numpy as np
 from vio.configtools import to_mapping
 from vio.datasets.motion import MIN_LOOP_LAP_S, SmoothMotion, SplineMotion, make_motion, min_loop_seconds
 from vio.datasets.scene import Scene
+from vio.datasets.scene_mesh import write_mesh_ply
+from vio.datasets.tumvi import MountedMotion, mount_rotation, tumvi_imu_noise, tumvi_rig
 from vio.errors import ConfigError, DatasetError, VioError
 from vio.fsutil import atomic_output_dir, atomic_write_text
 from vio.types import CameraModel, DistortionModel, ImuBatch, ImuNoise, StereoRig, Trajectory
@@ -114,6 +116,11 @@ class SynthConfig:
     Attributes:
         seconds: sequence length [s] (semi-real: span of GT stamps used from its start).
         seed: master seed; each sensor gets its own stream.
+        scene_seed: seed of the room's textures and boxes (None: drawn from ``seed``). Sessions
+            with the same scene seed and different ``seed`` fly different paths through the same
+            room, in the same ground-truth world frame (semi-real: the room then encloses the
+            whole ``trajectory_tum``, so every time window of it shares one room).
+        start_s: semi-real mode: skip the first ``start_s`` seconds of the trajectory [s].
         loop: closed path revisiting its start pose at least twice.
         static_start_s: standstill at the start [s] (simulated mode).
         ramp_s: smooth speed-up after the standstill [s].
@@ -129,10 +136,15 @@ class SynthConfig:
         cam1_gain: brightness of cam1 relative to cam0 [-].
         texel_m: scene texture resolution [m].
         trajectory_tum, imu_csv: semi-real mode inputs (both or neither).
+        rig: ``"euroc"`` (V1_01 radtan pair, ground truth in ``state_groundtruth_estimate0``) or
+            ``"tumvi"`` (TUM-VI 512x512 equidistant fisheye pair and BMI160 noise, ground truth as
+            TUM-VI ships it: ``mocap0``, 8 columns, IMU pose; simulated mode only).
     """
 
     seconds: float = 30.0
     seed: int = 0
+    scene_seed: int | None = None
+    start_s: float = 0.0
     loop: bool = False
     static_start_s: float = 2.0
     ramp_s: float = 1.0
@@ -153,8 +165,13 @@ class SynthConfig:
     texel_m: float = 0.004
     trajectory_tum: str | None = None
     imu_csv: str | None = None
+    rig: str = "euroc"
 
     def __post_init__(self) -> None:
+        if self.rig not in ("euroc", "tumvi"):
+            raise ConfigError(f"synth: rig must be 'euroc' or 'tumvi', got {self.rig!r}")
+        if self.rig == "tumvi" and self.trajectory_tum is not None:
+            raise ConfigError("synth: the tumvi rig renders simulated flights only (semi-real copies a EuRoC IMU)")
         if not (self.seconds > 0 and np.isfinite(self.seconds)):
             raise ConfigError(f"synth: seconds must be positive, got {self.seconds}")
         if self.static_start_s < 0 or self.ramp_s <= 0:
@@ -165,6 +182,10 @@ class SynthConfig:
             raise ConfigError("synth: semi-real mode needs both trajectory_tum and imu_csv")
         if self.seed < 0:
             raise ConfigError(f"synth: seed must be >= 0, got {self.seed}")
+        if self.scene_seed is not None and self.scene_seed < 0:
+            raise ConfigError(f"synth: scene_seed must be >= 0, got {self.scene_seed}")
+        if self.start_s < 0 or (self.start_s > 0 and self.trajectory_tum is None):
+            raise ConfigError("synth: start_s must be >= 0 and applies to semi-real mode only")
         if self.blur_samples < 1 or self.exposure_s < 0:
             raise ConfigError("synth: blur_samples must be >= 1 and exposure_s >= 0")
         if self.imu_noise_scale < 0:
@@ -278,6 +299,12 @@ def _default_room(seed: int, texel_m: float) -> Scene:
     return Scene.default_room(seed, texel_m=texel_m)
 
 
+def _scene_seed(cfg: SynthConfig, s_scene: np.random.SeedSequence) -> int:
+    """The room's seed: ``cfg.scene_seed``, else drawn from the master seed's scene stream."""
+    drawn = int(np.random.default_rng(s_scene).integers(2**31))
+    return drawn if cfg.scene_seed is None else int(cfg.scene_seed)
+
+
 def _T(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
@@ -328,8 +355,10 @@ def generate(out_dir: str | Path, cfg: SynthConfig = SynthConfig(), progress: Pr
                        "(an earlier synth folder is replaced, anything else is never overwritten)")
     ss = np.random.SeedSequence(cfg.seed)
     s_traj, s_scene, s_imu, s_cam0, s_cam1, s_bias = ss.spawn(6)
-    rig = euroc_rig(cfg.camera_rate_hz)
-    noise = euroc_imu_noise(cfg.imu_rate_hz)
+    tumvi = cfg.rig == "tumvi"
+    rig = tumvi_rig(cfg.camera_rate_hz) if tumvi else euroc_rig(cfg.camera_rate_hz)
+    noise = tumvi_imu_noise(cfg.imu_rate_hz) if tumvi else euroc_imu_noise(cfg.imu_rate_hz)
+    gt_folder = "mocap0" if tumvi else "state_groundtruth_estimate0"
     frame_dt_ns = int(round(1e9 / cfg.camera_rate_hz))
     imu_dt_ns = int(round(1e9 / cfg.imu_rate_hz))
     notes: list[str] = []
@@ -339,6 +368,8 @@ def generate(out_dir: str | Path, cfg: SynthConfig = SynthConfig(), progress: Pr
             np.random.default_rng(s_traj), t0_ns=cfg.t0_ns, seconds=cfg.seconds,
             static_s=cfg.static_start_s, loop=cfg.loop, ramp_s=cfg.ramp_s,
         )
+        if tumvi:  # TUM-VI's IMU axes, cam0 still looking where the EuRoC cam0 would
+            motion = MountedMotion(motion, mount_rotation(rig))  # type: ignore[assignment]
         n_frames = max(1, int(np.floor(cfg.seconds * cfg.camera_rate_hz + 1e-9)))
         frame_t = cfg.t0_ns + frame_dt_ns * np.arange(n_frames, dtype=np.int64)
         # IMU covers the frames with 0.1 s of margin on each side (as in EuRoC).
@@ -355,7 +386,7 @@ def generate(out_dir: str | Path, cfg: SynthConfig = SynthConfig(), progress: Pr
         R_gt, p_gt = motion.pose(imu_t)
         gt = Trajectory(imu_t, p_gt, R_gt)
         v_gt = motion.velocity(imu_t)
-        scene_seed = int(np.random.default_rng(s_scene).integers(2**31))
+        scene_seed = _scene_seed(cfg, s_scene)
         scene = _default_room(scene_seed, cfg.texel_m)
         notes.append("Simulated flight: exact ground truth (pose, velocity, true IMU biases at every IMU sample).")
     else:
@@ -369,7 +400,8 @@ def generate(out_dir: str | Path, cfg: SynthConfig = SynthConfig(), progress: Pr
             raise DatasetError(
                 cfg.imu_csv, f"IMU spans [{imu_stamps[0]}, {imu_stamps[-1]}] ns, which covers fewer than 4 poses of "
                 f"{cfg.trajectory_tum} ([{tum.t_ns[0]}, {tum.t_ns[-1]}] ns)")
-        first = int(tum.t_ns[inside][0])
+        first = int(tum.t_ns[inside][0]) + int(round(cfg.start_s * 1e9))
+        inside &= tum.t_ns >= first
         span = inside & (tum.t_ns - first <= int(round(cfg.seconds * 1e9)))
         sub = tum.subset(np.flatnonzero(span))
         if len(sub) < 4:
@@ -379,8 +411,9 @@ def generate(out_dir: str | Path, cfg: SynthConfig = SynthConfig(), progress: Pr
         gt = sub
         v_gt = motion.velocity(sub.t_ns)
         bias_g = bias_a = np.zeros((len(sub), 3))
-        scene_seed = int(np.random.default_rng(s_scene).integers(2**31))
-        scene = Scene.enclosing(sub.p_W_X, seed=scene_seed, texel_m=cfg.texel_m)
+        scene_seed = _scene_seed(cfg, s_scene)
+        room_p = sub.p_W_X if cfg.scene_seed is None else tum.p_W_X
+        scene = Scene.enclosing(room_p, seed=scene_seed, texel_m=cfg.texel_m)
         notes.append(
             "Semi-real: poses from " + os.path.basename(str(cfg.trajectory_tum)) + ", IMU rows copied verbatim from "
             + os.path.basename(str(cfg.imu_csv)) + ". Ground-truth velocity = derivative of a cubic spline through "
@@ -401,11 +434,13 @@ def generate(out_dir: str | Path, cfg: SynthConfig = SynthConfig(), progress: Pr
         mav = tmp / "mav0"
         for c, cam in enumerate((rig.left, rig.right)):
             (mav / f"cam{c}" / "data").mkdir(parents=True)
-            write_camera_yaml(mav / f"cam{c}" / "sensor.yaml", cam, comment=f"synthetic VI-Sensor cam{c} (EuRoC V1_01 calibration)")
+            write_camera_yaml(mav / f"cam{c}" / "sensor.yaml", cam, comment=f"synthetic cam{c} (TUM-VI 512 calibration)"
+                              if tumvi else f"synthetic VI-Sensor cam{c} (EuRoC V1_01 calibration)")
         (mav / "imu0").mkdir()
-        write_imu_yaml(mav / "imu0" / "sensor.yaml", noise, comment="synthetic IMU (EuRoC ADIS16448 noise model)")
-        (mav / "state_groundtruth_estimate0").mkdir()
-        write_generic_yaml(mav / "state_groundtruth_estimate0" / "sensor.yaml", "visual-inertial", np.eye(4),
+        write_imu_yaml(mav / "imu0" / "sensor.yaml", noise, comment="synthetic IMU (TUM-VI BMI160 noise model)"
+                       if tumvi else "synthetic IMU (EuRoC ADIS16448 noise model)")
+        (mav / gt_folder).mkdir()
+        write_generic_yaml(mav / gt_folder / "sensor.yaml", "visual-inertial", np.eye(4),
                            comment="synthetic ground truth of the body (= IMU) frame")
         write_body_yaml(mav / "body.yaml", comment="synthetic MAV")
 
@@ -417,7 +452,10 @@ def generate(out_dir: str | Path, cfg: SynthConfig = SynthConfig(), progress: Pr
             margin = int(0.5e9)
             _copy_imu_rows(Path(cfg.imu_csv), imu_table, imu_stamps, mav / "imu0" / "data.csv",
                            int(frame_t[0]) - margin, int(frame_t[-1]) + margin)
-        write_euroc_csv(mav / "state_groundtruth_estimate0" / "data.csv", gt, v_gt, bias_g, bias_a)
+        if tumvi:
+            write_euroc_csv(mav / gt_folder / "data.csv", gt)
+        else:
+            write_euroc_csv(mav / gt_folder / "data.csv", gt, v_gt, bias_g, bias_a)
 
         # Camera poses of every exposure sample, then render frame by frame.
         all_t = (frame_t[:, None] + offs_ns[None, :]).ravel()
@@ -460,6 +498,8 @@ def generate(out_dir: str | Path, cfg: SynthConfig = SynthConfig(), progress: Pr
             "loop_period_s": getattr(motion, "period_s", None),
         }
         atomic_write_text(tmp / "synth.json", json.dumps(info, indent=1) + "\n")
+        write_mesh_ply(tmp / "scene_mesh.ply", *scene.surface_mesh(),
+                       comment="vio synth exact scene geometry (room inside + boxes), ground-truth world frame, metres")
         readme = [
             "# Synthetic EuRoC sequence (vio synth)",
             "",
@@ -468,9 +508,11 @@ def generate(out_dir: str | Path, cfg: SynthConfig = SynthConfig(), progress: Pr
             "",
             *notes,
             "",
-            "Layout: mav0/ exactly as EuRoC ships it (cam0, cam1, imu0, state_groundtruth_estimate0, body.yaml).",
+            f"Layout: mav0/ exactly as {'TUM-VI' if tumvi else 'EuRoC'} ships it (cam0, cam1, imu0, {gt_folder}, body.yaml)"
+            + (": 512x512 equidistant fisheye pair, mocap0 = IMU pose (8 columns: no velocity or biases)." if tumvi else "."),
             "World frame: z up, gravity (0, 0, -9.81) m/s^2. Body frame = IMU frame. Ground-truth quaternion order: w x y z.",
             "synth.json: the full configuration, room, boxes and checker-marker positions (world frame, m).",
+            "scene_mesh.ply: the exact rendered geometry (room faces and boxes) as a triangle mesh (world frame, m).",
             "",
         ]
         atomic_write_text(tmp / "README.md", "\n".join(readme))

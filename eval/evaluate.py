@@ -144,13 +144,16 @@ def associate_trajectories(gt: Trajectory, est: Trajectory, cfg: EvalConfig) -> 
     return assoc
 
 
-def evaluate(gt: Trajectory, est: Trajectory, config: EvalConfig | None = None) -> EvalResult:
+def evaluate(gt: Trajectory, est: Trajectory, config: EvalConfig | None = None,
+             alignment: AlignmentResult | None = None) -> EvalResult:
     """Associate, align and compute ATE, RPE and segment errors.
 
     Args:
         gt: ground-truth poses T_Wgt_B (any rate).
         est: estimated poses T_West_B (any rate).
         config: settings (defaults: posyaw, 10 ms, RPE 1 m and 1 s, segments 7..35 m).
+        alignment: applied as-is instead of fitting one (nothing is fitted on ``est``): e.g. the
+            alignment of a mapping run, for a run localised in its map (:func:`alignment_of`).
     Raises:
         EvalError: no overlap, too few matches, degenerate alignment.
     """
@@ -175,7 +178,8 @@ def evaluate(gt: Trajectory, est: Trajectory, config: EvalConfig | None = None) 
     if cfg.align_first_s is not None and cfg.align is not Alignment.NONE:
         t_rel = (g.t_ns - g.t_ns[0]).astype(np.float64) * 1e-9
         n_align = int(np.count_nonzero(t_rel <= cfg.align_first_s))
-    alignment = align(g, e, cfg.align, n_align)
+    if alignment is None:
+        alignment = align(g, e, cfg.align, n_align)
     if alignment.from_orientations:
         _warn(f"{cfg.align.value} alignment: the ground-truth positions barely move (RMS spread under "
               f"{MIN_POSITION_SPREAD_M * 100:g} cm), so the rotation was aligned on the orientations instead")
@@ -212,3 +216,8 @@ def evaluate(gt: Trajectory, est: Trajectory, config: EvalConfig | None = None) 
             "frame or quaternion-order mix-up (body vs camera frame, wxyz vs xyzw)"
         )
     return EvalResult(cfg, assoc, alignment, g, e, ea, trans, rot, dp, rpes, segs, warnings)
+
+
+def alignment_of(gt: Trajectory, est: Trajectory, config: EvalConfig | None = None) -> AlignmentResult:
+    """The alignment :func:`evaluate` fits of ``est`` onto ``gt`` (``config.align``, association, first-s)."""
+    return evaluate(gt, est, config).alignment

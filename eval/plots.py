@@ -17,6 +17,7 @@ from matplotlib.figure import Figure
 from scipy.spatial.transform import Rotation
 
 from vio.eval.evaluate import EvalResult
+from vio.eval.report import PLOT_TITLES
 
 GT_COLOR = "#404040"
 EST_COLOR = "#1f77b4"
@@ -24,7 +25,7 @@ LOOP_COLOR = "#d62728"
 ERR_CMAP = "viridis"
 DPI = 110
 
-__all__ = ["render_all", "fig_trajectory", "fig_xyz", "fig_rpy", "fig_ate", "fig_error_map", "fig_segments", "fig_rpe", "to_png"]
+__all__ = ["PLOT_TITLES", "render_all", "fig_trajectory", "fig_xyz", "fig_rpy", "fig_ate", "fig_error_map", "fig_segments", "fig_rpe", "to_png"]
 
 
 def _figure(w: float, h: float) -> Figure:
@@ -33,10 +34,25 @@ def _figure(w: float, h: float) -> Figure:
     return fig
 
 
+def _fixed_figure(w: float, h: float, *, left: float = 0.8, right: float = 0.2, bottom: float = 0.6,
+                  top: float = 0.4, wspace: float = 0.0, hspace: float = 0.0) -> Figure:
+    """A ``w`` x ``h`` inch figure whose margins and gaps are given in inches.
+
+    Fixed margins instead of a layout engine: constrained layout measures every
+    text twice and was half the cost of a report. Titles are placed at ``y=1.0``
+    for the same reason (matplotlib then skips its search for overlapping labels).
+    """
+    fig = Figure(figsize=(w, h), dpi=DPI)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        wspace=wspace, hspace=hspace)
+    return fig
+
+
 def to_png(fig: Figure) -> bytes:
-    """PNG bytes of a figure."""
+    """PNG bytes of a figure (fast zlib level: the plots are flat colours and compress well anyway)."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
+    fig.savefig(buf, format="png", dpi=DPI, pil_kwargs={"compress_level": 1})
     return buf.getvalue()
 
 
@@ -72,7 +88,7 @@ def _loop_pairs(res: EvalResult, loops: Sequence[dict] | None) -> list[tuple[int
 
 def fig_trajectory(res: EvalResult, loops: Sequence[dict] | None = None) -> Figure:
     """Top view (x-y) and side view (x-z) of the aligned estimate vs the ground truth."""
-    fig = _figure(11, 5)
+    fig = _fixed_figure(11, 5, wspace=0.22)
     axes = fig.subplots(1, 2)
     ix = _ix(len(res.gt))
     pg, pe = res.gt.p_W_X[ix], res.est_aligned.p_W_X[ix]
@@ -88,7 +104,7 @@ def fig_trajectory(res: EvalResult, loops: Sequence[dict] | None = None) -> Figu
                     marker=".", label="loop closure" if k == 0 else None)
         ax.set_xlabel(f"{'xyz'[a]} [m]")
         ax.set_ylabel(f"{'xyz'[b]} [m]")
-        ax.set_title(title)
+        ax.set_title(title, y=1.0)
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(True, alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
@@ -97,7 +113,7 @@ def fig_trajectory(res: EvalResult, loops: Sequence[dict] | None = None) -> Figu
 
 def fig_xyz(res: EvalResult) -> Figure:
     """x, y, z over time, estimate vs ground truth."""
-    fig = _figure(10, 6.5)
+    fig = _fixed_figure(10, 6.5, hspace=0.1)
     axes = fig.subplots(3, 1, sharex=True)
     ix = _ix(len(res.gt))
     t = _t_s(res)[ix]
@@ -107,7 +123,7 @@ def fig_xyz(res: EvalResult) -> Figure:
         ax.set_ylabel(f"{'xyz'[k]} [m]")
         ax.grid(True, alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
-    axes[0].set_title("Position over time (ground-truth world frame)")
+    axes[0].set_title("Position over time (ground-truth world frame)", y=1.0)
     axes[-1].set_xlabel("time since first matched pose [s]")
     return fig
 
@@ -119,7 +135,7 @@ def _rpy_deg(R: np.ndarray) -> np.ndarray:
 
 def fig_rpy(res: EvalResult) -> Figure:
     """Roll, pitch, yaw (z-y'-x'' Euler angles, unwrapped) over time."""
-    fig = _figure(10, 6.5)
+    fig = _fixed_figure(10, 6.5, hspace=0.1)
     axes = fig.subplots(3, 1, sharex=True)
     ix = _ix(len(res.gt))
     t = _t_s(res)[ix]
@@ -132,14 +148,42 @@ def fig_rpy(res: EvalResult) -> Figure:
         ax.set_ylabel(f"{name} [deg]")
         ax.grid(True, alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
-    axes[0].set_title("Orientation over time (roll-pitch-yaw, z-y'-x'' convention)")
+    axes[0].set_title("Orientation over time (roll-pitch-yaw, z-y'-x'' convention)", y=1.0)
     axes[-1].set_xlabel("time since first matched pose [s]")
     return fig
 
 
-def fig_ate(res: EvalResult) -> Figure:
-    """Absolute translation and rotation error over time."""
-    fig = _figure(10, 5.5)
+EVENT_STYLE = {  # kind -> (colour, label): what the run's health record marks on the time plots
+    "imu_gap": ("#ff7f0e", "IMU gap (bridged by vision)"),
+    "imu_none": ("#bcbd22", "no IMU"),
+    "lost": ("#7f7f7f", "tracking lost"),
+    "reset": ("#d62728", "smoother reset"),
+    "relocalised": ("#2ca02c", "relocalised"),
+}
+
+
+def _mark_events(axes, res: EvalResult, events: Sequence[dict] | None) -> None:
+    """Shade spans and draw instants of the run's events (times of the estimate) on time axes."""
+    if not events or not len(res.est):
+        return
+    t0 = int(res.gt.t_ns[0])
+    seen: set[str] = set()
+    for ev in events:
+        color, label = EVENT_STYLE.get(ev.get("kind"), ("#000000", str(ev.get("kind"))))
+        a, b = (int(ev["t0_ns"]) - t0) * 1e-9, (int(ev["t1_ns"]) - t0) * 1e-9
+        for k, ax in enumerate(axes):
+            lab = label if (k == 0 and label not in seen) else None
+            if b > a:
+                ax.axvspan(a, b, color=color, alpha=0.18, lw=0, label=lab)
+            else:
+                ax.axvline(a, color=color, lw=1.0, ls="-.", label=lab)
+        seen.add(label)
+
+
+def fig_ate(res: EvalResult, events: Sequence[dict] | None = None) -> Figure:
+    """Absolute translation and rotation error over time, with the run's events (gaps, losses,
+    resets, relocalisations) marked when given."""
+    fig = _fixed_figure(10, 5.5, hspace=0.1)
     a1, a2 = fig.subplots(2, 1, sharex=True)
     ix = _ix(len(res.gt))
     t = _t_s(res)[ix]
@@ -148,12 +192,13 @@ def fig_ate(res: EvalResult) -> Figure:
     a1.axhline(st["rmse"], color="#d62728", ls="--", lw=1.0, label=f"rmse {st['rmse']:.3f} m")
     a1.axhline(st["median"], color="#ff7f0e", ls=":", lw=1.0, label=f"median {st['median']:.3f} m")
     a1.set_ylabel("ATE translation [m]")
-    a1.legend(loc="best", fontsize=8)
-    a1.set_title(f"Absolute trajectory error ({res.alignment.method.value} alignment)")
+    a1.set_title(f"Absolute trajectory error ({res.alignment.method.value} alignment)", y=1.0)
     a2.plot(t, res.ate_rot_deg[ix], color="#9467bd", lw=1.0, label="rotation error")
     a2.axhline(sr["rmse"], color="#d62728", ls="--", lw=1.0, label=f"rmse {sr['rmse']:.2f} deg")
     a2.set_ylabel("ATE rotation [deg]")
     a2.set_xlabel("time since first matched pose [s]")
+    _mark_events((a1, a2), res, events)
+    a1.legend(loc="best", fontsize=8)
     a2.legend(loc="best", fontsize=8)
     for ax in (a1, a2):
         ax.grid(True, alpha=0.3)
@@ -163,7 +208,7 @@ def fig_ate(res: EvalResult) -> Figure:
 
 def fig_error_map(res: EvalResult) -> Figure:
     """Top view of the aligned estimate coloured by its translation error."""
-    fig = _figure(7.5, 6)
+    fig = _fixed_figure(7.5, 6, right=0.35)
     ax = fig.subplots()
     ix = _ix(len(res.gt))
     p = res.est_aligned.p_W_X[ix, :2]
@@ -180,7 +225,7 @@ def fig_error_map(res: EvalResult) -> Figure:
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title("Estimate coloured by translation error (top view)")
+    ax.set_title("Estimate coloured by translation error (top view)", y=1.0)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     return fig
@@ -202,13 +247,13 @@ def _boxes(ax, data: list[np.ndarray], labels: list[str], color: str) -> None:
 def _box_pair(labels: list[str], trans: list[np.ndarray], rot: list[np.ndarray], xlabel: str,
               trans_label: str, rot_label: str, trans_title: str, rot_title: str) -> Figure:
     """Two box-plot panels (translation, rotation) over the same labelled groups."""
-    fig = _figure(10, 4.2)
+    fig = _fixed_figure(10, 4.2, bottom=0.85, wspace=0.22)
     for ax, data, color, ylabel, title in zip(fig.subplots(1, 2), (trans, rot), (EST_COLOR, "#9467bd"),
                                               (trans_label, rot_label), (trans_title, rot_title)):
         _boxes(ax, data, labels, color)
         ax.set_ylabel(ylabel)
         ax.set_xlabel(xlabel)
-        ax.set_title(title)
+        ax.set_title(title, y=1.0)
     return fig
 
 
@@ -228,26 +273,17 @@ def fig_rpe(res: EvalResult) -> Figure:
                      "Relative pose error, translation", "Relative pose error, rotation")
 
 
-PLOT_TITLES = {
-    "trajectory": "Top and side view",
-    "error_map": "Trajectory coloured by error",
-    "ate": "Absolute error over time",
-    "xyz": "Position over time",
-    "rpy": "Orientation over time",
-    "segments": "Relative error per sub-trajectory length",
-    "rpe": "Relative pose error",
-}
-
-
-def render_all(res: EvalResult, loops: Sequence[dict] | None = None) -> dict[str, bytes]:
-    """All plots as PNG bytes, keyed by name (see ``PLOT_TITLES``)."""
+def render_all(res: EvalResult, loops: Sequence[dict] | None = None,
+               events: Sequence[dict] | None = None) -> dict[str, bytes]:
+    """All plots as PNG bytes, keyed by name (see ``PLOT_TITLES``); ``events`` from the run's
+    health record (``vio.health.read_events``) are marked on the error-over-time plot."""
     figs = {
         "trajectory": fig_trajectory(res, loops),
         "error_map": fig_error_map(res),
-        "ate": fig_ate(res),
+        "ate": fig_ate(res, events),
         "xyz": fig_xyz(res),
         "rpy": fig_rpy(res),
-        "segments": fig_segments(res),
+        **({"segments": fig_segments(res)} if res.segments else {}),
         "rpe": fig_rpe(res),
     }
     return {name: to_png(fig) for name, fig in figs.items()}

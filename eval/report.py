@@ -12,6 +12,7 @@ import hashlib
 import html
 import json
 import platform
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -36,17 +37,39 @@ ALIGN_STATEMENT = {
 }
 
 
+#: Plot names in report order with their section titles (:func:`vio.eval.plots.render_all` draws them).
+PLOT_TITLES = {
+    "trajectory": "Top and side view",
+    "error_map": "Trajectory coloured by error",
+    "ate": "Absolute error over time",
+    "xyz": "Position over time",
+    "rpy": "Orientation over time",
+    "segments": "Relative error per sub-trajectory length",
+    "rpe": "Relative pose error",
+}
+
+
+def _version(name: str) -> str:
+    """A library's version without importing it (matplotlib alone costs more than a plot-less report)."""
+    module = sys.modules.get(name)
+    if module is not None:
+        return str(module.__version__)
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "not installed"
+
+
 def versions() -> dict[str, str]:
     """Versions of the tool and of the libraries that change the numbers or plots."""
-    import matplotlib
-    import scipy
-
     return {
         "vio": __version__,
         "python": platform.python_version(),
         "numpy": np.__version__,
-        "scipy": scipy.__version__,
-        "matplotlib": matplotlib.__version__,
+        "scipy": _version("scipy"),
+        "matplotlib": _version("matplotlib"),
     }
 
 
@@ -153,9 +176,9 @@ def per_pose_csv(res: EvalResult) -> str:
     head = ("t_ns,t_s,trans_err_m,rot_err_deg,err_x_m,err_y_m,err_z_m,"
             "gt_x_m,gt_y_m,gt_z_m,est_x_m,est_y_m,est_z_m,est_t_ns\n")
     fmt = "%d,%d.%09d," + ",".join(["%.9g"] * cols.shape[1]) + ",%d\n"
-    rows = (fmt % (tn, tn // 1_000_000_000, tn % 1_000_000_000, *row, te)
-            for tn, row, te in zip(t.tolist(), cols.tolist(), res.est.t_ns.tolist()))
-    return head + "".join(rows)
+    s, ns = np.divmod(t, 1_000_000_000)
+    columns = [t.tolist(), s.tolist(), ns.tolist(), *cols.T.tolist(), res.est.t_ns.tolist()]
+    return head + "".join(map(fmt.__mod__, zip(*columns)))
 
 
 def _f(v: float | None, nd: int = 4) -> str:
@@ -227,8 +250,6 @@ def _settings_lines(rep: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 def report_markdown(res: EvalResult, rep: dict[str, Any], plot_names: Sequence[str]) -> str:
-    from vio.eval.plots import PLOT_TITLES
-
     lines = ["# Trajectory evaluation", ""]
     for w in rep["warnings"]:
         lines.append(f"> **Warning:** {w}")
@@ -260,8 +281,6 @@ code{background:#f6f6f6;padding:0 .2em}
 
 def report_html(res: EvalResult, rep: dict[str, Any], plots: dict[str, bytes]) -> str:
     """Self-contained HTML (plots embedded as base64 PNG)."""
-    from vio.eval.plots import PLOT_TITLES
-
     e = html.escape
     parts = ["<!DOCTYPE html><html><head><meta charset='utf-8'><title>vio trajectory evaluation</title>",
              f"<style>{_CSS}</style></head><body><h1>Trajectory evaluation</h1>"]
@@ -310,16 +329,21 @@ def write_report(
     loops: Sequence[dict] | None = None,
     plots: bool = True,
     extra: dict[str, Any] | None = None,
+    events: Sequence[dict] | None = None,
 ) -> dict[str, Any]:
-    """Write the whole report folder atomically; returns the ``report.json`` content."""
+    """Write the whole report folder atomically; returns the ``report.json`` content. ``events``: the
+    run's gaps, losses, resets and relocalisations (counted in the report, marked on the plots)."""
     rep = report_dict(res, inputs, extra)
     if loops:
         rep["loop_closures"] = len(loops)
+    if events:
+        kinds = sorted({e["kind"] for e in events})
+        rep["run_events"] = {k: sum(1 for e in events if e["kind"] == k) for k in kinds}
     pngs: dict[str, bytes] = {}
     if plots:
         from vio.eval.plots import render_all
 
-        pngs = render_all(res, loops)
+        pngs = render_all(res, loops, events)
     with atomic_output_dir(out_dir) as tmp:
         (tmp / "report.json").write_text(json.dumps(rep, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         (tmp / "per_pose_errors.csv").write_text(per_pose_csv(res), encoding="utf-8")

@@ -2,15 +2,28 @@
 
 Units are in the names: ``_px`` pixels of the *rectified* images, ``_m`` metres,
 ``_s`` seconds. Modes are enums. :func:`vio.configtools.from_mapping` fills it
-from YAML; ``FrontendConfig.validated()`` checks ranges (raises ConfigError).
+from YAML. Ranges are checked in ``__post_init__``, so an invalid configuration cannot
+be built at all; the error is one ConfigError naming the dotted key (:func:`require`, which
+``LoopConfig`` uses too).
 """
 
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from vio.errors import ConfigError
+
+
+def require(section: str, cfg: Any, names: tuple[str, ...], ok: Callable[[Any], bool], rule: str) -> None:
+    """Check fields of a config dataclass: ConfigError ``section.name: must be RULE, got VALUE`` for the
+    first of ``names`` whose value fails ``ok`` (the one validation style of the frontend's configs)."""
+    for name in names:
+        value = getattr(cfg, name)
+        if not ok(value):
+            raise ConfigError(f"{section}.{name}: must be {rule}, got {value!r}")
 
 
 class Detector(enum.Enum):
@@ -48,18 +61,28 @@ class FrontendConfig:
             is not re-scanned every frame).
         redetect_interval: see above [frames].
         max_track_age: a track older than this many frames is ended (its landmark gets a fresh id).
-        klt_window_px: KLT window side (odd).
-        klt_levels: pyramid levels above the base image (3 -> 4 images).
+        klt_window_px: temporal KLT window side (odd).
+        klt_levels: pyramid levels above the base image (2 -> 3 images) of the temporal KLT and of the
+            stereo match of new tracks. Two suffice with the gyro + parallax-flow start; one lost
+            accuracy on the synthetic benchmark.
         klt_backward_levels: pyramid levels of the backward (forward-backward check) pass when a gyro
             prediction seeds it (it then starts about as close to its answer as the forward pass did).
+        klt_flow_prediction: start the temporal KLT at the gyro rotation prediction plus the track's last
+            parallax flow (its image motion beyond the rotation), not at the rotation prediction alone.
         klt_max_iterations, klt_epsilon: KLT termination criteria.
         fb_max_error_px: forward-backward (cur -> prev) round-trip error limit.
-        stereo_window_px: KLT window side of the stereo match (odd; smaller than the temporal one: same
-            exposure instant, no motion blur difference, and it halves the cost).
-        stereo_on_keyframes_only: match stereo on the frontend's keyframes only (saves ~40 % of the
-            frontend time); non-keyframes then carry NaN right pixels and PnP uses the last keyframe's
-            stereo points. Off by default: the backend also makes keyframes of its own (its time-gap
-            rule, the initialisation frame), and those need stereo.
+        stereo_window_px: KLT window side of the stereo match (odd; 11 left the real EuRoC matches
+            less well row-aligned: 95th percentile |v_left - v_right| 1.0 px against 0.83 px).
+        stereo_tracked_levels: pyramid levels above the base image of the stereo match of tracks whose
+            disparity is known from an earlier match (the search starts near its answer); new tracks use
+            ``klt_levels``.
+        stereo_on_keyframes_only: match stereo on the frontend's keyframes only (the backend uses stereo
+            at keyframes only); non-keyframes then carry NaN right pixels and PnP uses the last
+            keyframe's stereo points. The backend's own keyframes: its time-gap backstop
+            (``backend.max_keyframe_gap_s``, not shorter than ``kf_max_gap_s``) is measured from a
+            keyframe at least as recent, so it does not fire between frontend keyframes; its
+            initialisation frame may lack stereo, and its landmarks then start at the next keyframes
+            (no accuracy loss measured on the benchmarks).
         stereo_skip_after_failures: on non-keyframes, a track whose last this many stereo matches failed
             (occluded, outside the right image, ambiguous) is only retried every ``stereo_retry_interval``
             frames; keyframes always try every track.
@@ -67,7 +90,10 @@ class FrontendConfig:
         stereo_prior_tolerance_px: a tracked point whose new disparity is within this of its previous
             one skips the right -> left check.
         stereo_max_dv_px: epipolar check |v_left - v_right| of a stereo match.
-        min_depth_m, max_depth_m: accepted stereo depth range (gives the disparity range).
+        min_depth_m, max_depth_m: accepted stereo depth range, the one home of it: the disparity range
+            of the stereo match is ``RectifiedStereoCamera.disparity_range(min_depth_m, max_depth_m)``,
+            every right pixel handed out lies in it (loop closure and the backend rely on that), and
+            ``min_depth_m`` bounds the motion of depth-less tracks in the PnP check.
         stereo_lr_check: re-track right -> left and require a round-trip error below ``stereo_lr_max_error_px``.
         stereo_lr_max_error_px: see above.
         outlier_rejection: geometric RANSAC model for temporal tracks.
@@ -76,13 +102,16 @@ class FrontendConfig:
         ransac_max_iterations: RANSAC iteration cap.
         kf_min_parallax_px: keyframe when the median rotation-compensated parallax since the last keyframe exceeds this.
         kf_min_tracked_fraction: keyframe when fewer than this fraction of the last keyframe's tracks survive.
-        kf_max_gap_s: keyframe when this long has passed since the last keyframe.
+        kf_max_gap_s: keyframe when this long has passed since the last keyframe (the keyframe time gap;
+            ``backend.max_keyframe_gap_s`` is only the backend's backstop and should not be shorter).
         kf_min_gap_frames: frames between keyframes at least (parallax/fraction rules only; the first frame and
             tracking trouble always make a keyframe).
         min_tracks_ok: fewer tracks -> status FEW_FEATURES (and a keyframe).
         min_tracks_lost: fewer tracks -> status LOST.
         gain_compensation: before KLT, map the right image (stereo) and the previous image
             (temporal) onto the grey-level mean and std of the current left image.
+        gain_min_change: skip that map when it would move no grey level by this much or more [grey levels]
+            (0: always apply it).
         fast_remap: convert the rectification maps to fixed point CV_16SC2 (1/32 px steps; measured slower than
             float maps with OpenCV 5.1 on x86, so off by default).
     """
@@ -98,14 +127,16 @@ class FrontendConfig:
     redetect_fraction: float = 0.9
     redetect_interval: int = 5
     max_track_age: int = 400
-    klt_window_px: int = 21
-    klt_levels: int = 3
-    klt_backward_levels: int = 1
-    klt_max_iterations: int = 15
-    klt_epsilon: float = 0.01
+    klt_window_px: int = 15
+    klt_levels: int = 2
+    klt_backward_levels: int = 0
+    klt_flow_prediction: bool = True
+    stereo_tracked_levels: int = 1
+    klt_max_iterations: int = 10
+    klt_epsilon: float = 0.03
     fb_max_error_px: float = 0.7
     stereo_window_px: int = 15
-    stereo_on_keyframes_only: bool = False
+    stereo_on_keyframes_only: bool = True
     stereo_skip_after_failures: int = 2
     stereo_retry_interval: int = 5
     stereo_prior_tolerance_px: float = 1.0
@@ -125,41 +156,27 @@ class FrontendConfig:
     min_tracks_ok: int = 40
     min_tracks_lost: int = 10
     gain_compensation: bool = True
+    gain_min_change: float = 1.0
     fast_remap: bool = False
 
-    def validated(self) -> "FrontendConfig":
-        """Return self after range checks (ConfigError naming the key otherwise)."""
-        positive_ints = ("grid_cols", "grid_rows", "max_features", "max_track_age", "klt_max_iterations",
-                         "ransac_max_iterations", "klt_window_px", "redetect_interval", "stereo_window_px",
-                         "stereo_retry_interval")
-        for name in positive_ints:
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"frontend.{name}: must be positive, got {getattr(self, name)}")
-        positive_floats = ("min_distance_px", "quality_level", "fb_max_error_px", "stereo_max_dv_px",
-                           "min_depth_m", "stereo_lr_max_error_px", "stereo_prior_tolerance_px",
-                           "ransac_threshold_px", "klt_epsilon", "kf_max_gap_s")
-        for name in positive_floats:
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"frontend.{name}: must be > 0, got {getattr(self, name)}")
-        for name in ("klt_window_px", "stereo_window_px"):
-            if getattr(self, name) % 2 == 0 or getattr(self, name) < 3:
-                raise ConfigError(f"frontend.{name}: must be odd and >= 3, got {getattr(self, name)}")
-        if self.klt_levels < 0 or self.klt_backward_levels < 0:
-            raise ConfigError(f"frontend.klt_levels, klt_backward_levels: must be >= 0, got "
-                              f"{self.klt_levels}, {self.klt_backward_levels}")
-        if not self.max_depth_m > self.min_depth_m:
-            raise ConfigError(
-                f"frontend.max_depth_m: must exceed min_depth_m ({self.min_depth_m}), got {self.max_depth_m}")
-        for name in ("redetect_fraction", "kf_min_tracked_fraction", "ransac_confidence"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ConfigError(f"frontend.{name}: must be in [0, 1], got {getattr(self, name)}")
-        if self.min_tracks_lost > self.min_tracks_ok:
-            raise ConfigError("frontend.min_tracks_lost: must not exceed min_tracks_ok")
-        if self.border_px < 0 or self.kf_min_gap_frames < 0 or self.stereo_skip_after_failures < 0:
-            raise ConfigError("frontend: border_px, kf_min_gap_frames, stereo_skip_after_failures must be >= 0")
-        if self.fast_threshold <= 0:
-            raise ConfigError(f"frontend.fast_threshold: must be positive, got {self.fast_threshold}")
-        return self
+    def __post_init__(self) -> None:
+        # range checks at construction (YAML, code, dataclasses.replace alike): ConfigError naming the key
+        s = "frontend"
+        require(s, self, ("grid_cols", "grid_rows", "max_features", "max_track_age", "klt_max_iterations",
+                          "ransac_max_iterations", "redetect_interval", "stereo_retry_interval", "fast_threshold"),
+                lambda v: v > 0, "positive")
+        require(s, self, ("min_distance_px", "quality_level", "fb_max_error_px", "stereo_max_dv_px", "min_depth_m",
+                          "stereo_lr_max_error_px", "stereo_prior_tolerance_px", "ransac_threshold_px",
+                          "klt_epsilon", "kf_max_gap_s"), lambda v: v > 0, "> 0")
+        require(s, self, ("klt_window_px", "stereo_window_px"), lambda v: v % 2 == 1 and v >= 3, "odd and >= 3")
+        require(s, self, ("klt_levels", "klt_backward_levels", "stereo_tracked_levels", "gain_min_change",
+                          "border_px", "kf_min_gap_frames",
+                          "stereo_skip_after_failures"), lambda v: v >= 0, ">= 0")
+        require(s, self, ("redetect_fraction", "kf_min_tracked_fraction", "ransac_confidence"),
+                lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+        require(s, self, ("max_depth_m",), lambda v: v > self.min_depth_m, f"> min_depth_m ({self.min_depth_m})")
+        require(s, self, ("min_tracks_lost",), lambda v: v <= self.min_tracks_ok,
+                f"<= min_tracks_ok ({self.min_tracks_ok})")
 
     @property
     def max_per_cell(self) -> int:

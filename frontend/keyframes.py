@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vio.frontend.config import FrontendConfig
-from vio.frontend.outliers import apply_homography, rotation_homography
+from vio.frontend.outliers import apply_homography
 
 
 class KeyframeReason(enum.Enum):
@@ -52,6 +52,7 @@ class KeyframeSelector:
     def __init__(self, cfg: FrontendConfig, K: np.ndarray) -> None:
         self.cfg = cfg
         self.K = np.asarray(K, dtype=np.float64)
+        self._K_inv = np.linalg.inv(self.K)
         self._kf_ids: np.ndarray | None = None
         self._kf_uv = np.zeros((0, 2))
         self._kf_t_ns = 0
@@ -79,7 +80,7 @@ class KeyframeSelector:
             common, i_kf, i_cur = np.intersect1d(self._kf_ids, track_ids, assume_unique=True, return_indices=True)
             fraction = len(common) / max(len(self._kf_ids), 1)
             if len(common):
-                pred = apply_homography(rotation_homography(self.K, self._R_cur_kf), self._kf_uv[i_kf])
+                pred = apply_homography(self.K @ self._R_cur_kf @ self._K_inv, self._kf_uv[i_kf])
                 parallax = float(np.median(np.linalg.norm(np.asarray(uv, np.float64)[i_cur] - pred, axis=1)))
             gap_s = (t_ns - self._kf_t_ns) * 1e-9
             if few_tracks:

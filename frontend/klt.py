@@ -1,15 +1,23 @@
 """Pyramidal Lucas-Kanade tracking: temporal (with forward-backward check) and left -> right stereo.
 
 OpenCV's Python binding does not accept precomputed pyramids (``buildOpticalFlowPyramid``
-output) in ``calcOpticalFlowPyrLK``, so every call builds its own from the images.
+output) in ``calcOpticalFlowPyrLK`` (OpenCV 5.1: "prevImg is not a numerical tuple"), so every
+call builds its own from the images; the tracker therefore keeps the number of calls and of
+pyramid levels small. Both passes run on the *raw* (distorted) images: rectifying whole images
+cost more than mapping the tracked points (:class:`~vio.frontend.rectify.Rectifier`).
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from vio.frontend.config import FrontendConfig
+
+if TYPE_CHECKING:
+    from vio.frontend.rectify import Rectifier
 
 Image = np.ndarray  # (H, W) uint8
 
@@ -27,15 +35,19 @@ def _lk(img_a: Image, img_b: Image, pts_a: np.ndarray, guess_b: np.ndarray, cfg:
     return p_b.reshape(-1, 2), status.reshape(-1).astype(bool)
 
 
-def match_brightness(image: np.ndarray, reference_mean_std: tuple[float, float]) -> np.ndarray:
+def match_brightness(image: np.ndarray, reference_mean_std: tuple[float, float], min_change: float = 0.0
+                     ) -> np.ndarray:
     """Affine grey-level map of a (H, W) uint8 image onto a reference (mean, std) [grey levels].
 
     KLT has no gain/bias term; the EuRoC cameras differ by ~15 grey levels between left and
     right and change exposure over time, which alone loses a third of the stereo matches.
+    The image itself is returned when the map moves no grey level by ``min_change`` or more.
     """
     mean, std = mean_std(image)
     gain = reference_mean_std[1] / max(std, 1e-6)
     bias = reference_mean_std[0] - gain * mean
+    if max(abs(bias), abs(255.0 * (gain - 1.0) + bias)) < min_change:  # the largest move is at 0 or 255
+        return image
     lut = np.clip(np.arange(256) * gain + bias + 0.5, 0, 255).astype(np.uint8)
     return cv2.LUT(image, lut)
 
@@ -46,7 +58,8 @@ def mean_std(image: np.ndarray) -> tuple[float, float]:
     return float(m[0, 0]), float(s[0, 0])
 
 
-def _inside(uv: np.ndarray, width: int, height: int, margin: float = 1.0) -> np.ndarray:
+def inside(uv: np.ndarray, width: int, height: int, margin: float = 1.0) -> np.ndarray:
+    """(N,) bool: (N, 2) pixels at least ``margin`` [px] inside a ``width`` x ``height`` image."""
     return ((uv[:, 0] >= margin) & (uv[:, 0] <= width - 1 - margin)
             & (uv[:, 1] >= margin) & (uv[:, 1] <= height - 1 - margin))
 
@@ -81,32 +94,30 @@ def track_temporal(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_gues
     levels = min(cfg.klt_backward_levels, cfg.klt_levels) if predicted else cfg.klt_levels
     uv_back, ok_back = _lk(img_cur, img_prev, uv_cur, uv_cur - (uv_guess - uv_prev), cfg, levels=levels)
     fb = np.linalg.norm(uv_back - uv_prev, axis=1)
-    ok &= ok_back & (fb < cfg.fb_max_error_px) & _inside(uv_cur, *size_wh)
+    ok &= ok_back & (fb < cfg.fb_max_error_px) & inside(uv_cur, *size_wh)
     return uv_cur, ok
 
 
-def disparity_range_px(fx: float, baseline_m: float, cfg: FrontendConfig) -> tuple[float, float]:
-    """(min, max) accepted disparity [px] from ``cfg.max_depth_m`` and ``cfg.min_depth_m``."""
-    return fx * baseline_m / cfg.max_depth_m, fx * baseline_m / cfg.min_depth_m
-
-
-def match_stereo(img_left: Image, img_right: Image, uv_left: np.ndarray, disparity_guess: np.ndarray,
-                 disparity_range: tuple[float, float], cfg: FrontendConfig, size_wh: tuple[int, int],
-                 prior_known: np.ndarray | None = None) -> np.ndarray:
-    """Find left points in the rectified right image.
+def match_stereo(img_left: Image, img_right: Image, uv_left: np.ndarray, uv_left_raw: np.ndarray,
+                 disparity_guess: np.ndarray, disparity_range: tuple[float, float], cfg: FrontendConfig,
+                 rectifier: "Rectifier", prior_known: np.ndarray | None = None) -> np.ndarray:
+    """Find left points in the right image: KLT between the *raw* images, checks in rectified pixels.
 
     Args:
-        img_left, img_right: rectified (H, W) uint8 left and right images.
-        uv_left: (N, 2) float32 left positions [px].
-        disparity_guess: (N,) initial disparity guesses [px] (the search starts at
-            ``(u - d, v)``, the same row).
-        disparity_range: (min, max) accepted disparity [px].
-        cfg: frontend parameters (``stereo_max_dv_px``, the left-right check).
-        size_wh: (width, height) [px].
-        prior_known: optional (N,) bool, the guess is a previously measured disparity; such
-            matches that land within ``stereo_prior_tolerance_px`` of it skip the right -> left check.
+        img_left, img_right: raw (distorted) (H, W) uint8 left and right images.
+        uv_left: (N, 2) rectified left positions [px].
+        uv_left_raw: (N, 2) the same positions in the raw left image [px].
+        disparity_guess: (N,) initial disparity guesses [px] (the search starts at the raw
+            right pixel of the rectified ``(u - d, v)``, the same rectified row).
+        disparity_range: (min, max) accepted disparity [px]
+            (``RectifiedStereoCamera.disparity_range`` of the frontend's depth range).
+        cfg: frontend parameters (``stereo_max_dv_px``, the left-right check, the pyramid levels).
+        rectifier: maps pixels between the raw and the rectified images.
+        prior_known: optional (N,) bool, the guess is a previously measured disparity: such points
+            are searched on ``stereo_tracked_levels`` pyramid levels, and a match that lands within
+            ``stereo_prior_tolerance_px`` of it skips the right -> left check.
     Returns:
-        (N, 2) right positions [px], NaN where no match passed the epipolar
+        (N, 2) rectified right positions [px], NaN where no match passed the epipolar
         (|dv| < stereo_max_dv_px), disparity and optional right -> left checks.
         The window is ``cfg.stereo_window_px``.
     """
@@ -114,24 +125,32 @@ def match_stereo(img_left: Image, img_right: Image, uv_left: np.ndarray, dispari
     out = np.full((n, 2), np.nan)
     if n == 0:
         return out
-    uv_left = np.ascontiguousarray(uv_left, dtype=np.float32)
-    guess = uv_left.copy()
-    guess[:, 0] -= np.asarray(disparity_guess, np.float32)
+    uv_left = np.asarray(uv_left, np.float64)
+    uv_left_raw = np.ascontiguousarray(uv_left_raw, dtype=np.float32)
+    d_guess = np.asarray(disparity_guess, np.float64)
+    start = uv_left.copy()
+    start[:, 0] -= d_guess
+    guess = rectifier.to_raw(start, 1)
     win = cfg.stereo_window_px
-    uv_right, ok = _lk(img_left, img_right, uv_left, guess, cfg, win)
+    known = np.zeros(n, bool) if prior_known is None else np.asarray(prior_known, bool)
+    raw_right, ok = np.zeros((n, 2), np.float32), np.zeros(n, bool)
+    # a known disparity starts the search close to its answer: fewer pyramid levels do
+    for sel, levels in ((known, cfg.stereo_tracked_levels), (~known, cfg.klt_levels)):
+        if sel.any():
+            raw_right[sel], ok[sel] = _lk(img_left, img_right, uv_left_raw[sel], guess[sel], cfg, win, levels)
+    size_wh = (img_left.shape[1], img_left.shape[0])
+    uv_right = rectifier.to_rect(raw_right, 1)
     d = uv_left[:, 0] - uv_right[:, 0]
+    ok &= inside(raw_right, *size_wh) & inside(uv_right, *size_wh)
     ok &= (np.abs(uv_left[:, 1] - uv_right[:, 1]) < cfg.stereo_max_dv_px)
-    ok &= (d >= disparity_range[0]) & (d <= disparity_range[1]) & _inside(uv_right, *size_wh)
-    check = ok.copy()
-    if prior_known is not None:
-        same = np.abs(d - np.asarray(disparity_guess)) < cfg.stereo_prior_tolerance_px
-        check &= ~(np.asarray(prior_known, bool) & same)
+    ok &= (d >= disparity_range[0]) & (d <= disparity_range[1])
+    check = ok & ~(known & (np.abs(d - d_guess) < cfg.stereo_prior_tolerance_px))
     if cfg.stereo_lr_check and check.any():
         idx = np.flatnonzero(check)
-        start = uv_right[idx].copy()  # mirrored guess: the same disparity back
-        start[:, 0] += np.asarray(disparity_guess, np.float32)[idx]
-        back, ok_back = _lk(img_right, img_left, uv_right[idx], start, cfg, win)
-        err = np.linalg.norm(back - uv_left[idx], axis=1)
+        back_start = uv_right[idx].copy()  # mirrored guess: the same disparity back
+        back_start[:, 0] += d_guess[idx]
+        back, ok_back = _lk(img_right, img_left, raw_right[idx], rectifier.to_raw(back_start, 0), cfg, win)
+        err = np.linalg.norm(back - uv_left_raw[idx], axis=1)
         ok[idx] = ok_back & (err < cfg.stereo_lr_max_error_px)
     out[ok] = uv_right[ok]
     return out

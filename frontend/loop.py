@@ -27,6 +27,11 @@ queries an inverted index of the earlier keyframes:
    it (``consistency_window_s``), which suppresses one-off aliasing (repeated
    texture).
 
+With a saved map (:meth:`LoopDetector.set_map`) each keyframe is also queried against a second
+database (:class:`~vio.frontend.placedb.Database`) holding the map's keyframes, through the same
+three steps (no ``min_gap_s`` across sessions); its result is ``LoopResult.map``. Descriptors:
+:mod:`vio.frontend.orbdesc`; index and per-session state: :mod:`vio.frontend.placedb`.
+
 Frames: ``Rl`` is the rectified left camera, ``B`` the body (IMU);
 ``T_B_Rl`` comes from the :class:`~vio.types.RectifiedStereoCamera`.
 """
@@ -40,11 +45,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vio.errors import ConfigError
-from vio.frontend.features import fast_strongest_first
+from vio.frontend.config import require
+from vio.frontend.orbdesc import describe, extra_corners, make_descriptor
+from vio.frontend.placedb import Database, InvertedIndex, KeyframeFeatures, l1_score
 from vio.frontend.vocabulary import DEFAULT_PATH, Vocabulary
 from vio.stats import summarize
 from vio.types import FrameObservations, LoopConstraint, RectifiedStereoCamera
+
+__all__ = ["Database", "InvertedIndex", "KeyframeFeatures", "LoopConfig", "LoopDetector", "LoopResult", "describe",
+           "extra_corners", "l1_score", "make_descriptor"]
 
 
 @dataclass(frozen=True)
@@ -70,7 +79,9 @@ class LoopConfig:
         min_inlier_cells: minimum occupied cells of a 4 x 4 grid over the query image by the inliers.
         ransac_reprojection_px: PnP RANSAC inlier threshold [px].
         max_mean_reprojection_px: maximum mean inlier reprojection error after refinement [px].
-        min_depth_m, max_depth_m: depth range of stereo points [m].
+        max_depth_m: tracks whose stereo depth exceeds this [m] get no 3-D point here (depth error grows
+            with its square); the near limit is the frontend's stereo depth range, which every right
+            pixel of the tracks already satisfies.
         consistency: consecutive keyframes that must verify a consistent match (1: no check).
         consistency_window_s: how close in time [s] the matches of consecutive queries must be.
         max_pose_disagreement_m, max_pose_disagreement_deg: maximum disagreement of the forward
@@ -80,6 +91,8 @@ class LoopConfig:
             queried and verified (to start the consistency chain of the next loop).
         sigma_rot_rad, sigma_trans_m: loop constraint standard deviation at ``min_inliers`` inliers,
             scaled by ``sqrt(min_inliers / inliers)``.
+        ransac_max_iterations, ransac_confidence: the forward PnP RANSAC's (OpenCV USAC) iteration cap
+            and success probability.
     """
 
     enabled: bool = True
@@ -98,7 +111,6 @@ class LoopConfig:
     min_inlier_cells: int = 5
     ransac_reprojection_px: float = 2.0
     max_mean_reprojection_px: float = 1.2
-    min_depth_m: float = 0.3
     max_depth_m: float = 15.0
     consistency: int = 2
     consistency_window_s: float = 2.0
@@ -107,41 +119,25 @@ class LoopConfig:
     max_pose_disagreement_deg: float = 1.0
     sigma_rot_rad: float = 0.01
     sigma_trans_m: float = 0.03
+    ransac_max_iterations: int = 200
+    ransac_confidence: float = 0.999
 
-    def validated(self) -> "LoopConfig":
-        if self.extra_corners < 0 or self.extra_fast_threshold < 1:
-            raise ConfigError("loop.extra_corners must be >= 0 and loop.extra_fast_threshold >= 1")
-        if not 7 <= self.descriptor_patch_px <= 63:
-            raise ConfigError("loop.descriptor_patch_px must be in [7, 63]")
-        if self.min_inliers < 6:
-            raise ConfigError("loop.min_inliers must be >= 6 (PnP)")
-        if self.consistency < 1 or self.max_candidates < 1:
-            raise ConfigError("loop.consistency and loop.max_candidates must be >= 1")
-        if not 0 < self.ratio_test <= 1:
-            raise ConfigError("loop.ratio_test must be in (0, 1]")
-        if self.min_gap_s < 0 or self.min_depth_m <= 0 or self.max_depth_m <= self.min_depth_m:
-            raise ConfigError("loop: min_gap_s >= 0 and 0 < min_depth_m < max_depth_m required")
-        return self
-
-
-@dataclass
-class KeyframeFeatures:
-    """ORB features of one keyframe.
-
-    Attributes:
-        kf: keyframe index; t_ns: its time [ns].
-        uv: (N, 2) rectified left pixels [px]; desc: (N, 32) uint8 ORB descriptors.
-        p_Rl: (N, 3) stereo points in the rectified left camera [m], NaN without depth.
-        words, weights: its TF-IDF bag of words.
-    """
-
-    kf: int
-    t_ns: int
-    uv: np.ndarray
-    desc: np.ndarray
-    p_Rl: np.ndarray
-    words: np.ndarray
-    weights: np.ndarray
+    def __post_init__(self) -> None:
+        # range checks at construction, as every frontend config: ConfigError naming the key
+        s = "loop"
+        require(s, self, ("extra_corners", "min_gap_s", "consistency_window_s", "min_loop_separation_kf"),
+                lambda v: v >= 0, ">= 0")
+        require(s, self, ("extra_fast_threshold", "consistency", "max_candidates", "ransac_max_iterations"),
+                lambda v: v >= 1, ">= 1")
+        require(s, self, ("descriptor_patch_px",), lambda v: 7 <= v <= 63, "in [7, 63]")
+        require(s, self, ("min_inliers",), lambda v: v >= 6, ">= 6 (PnP)")
+        require(s, self, ("min_inlier_cells",), lambda v: 1 <= v <= 16, "in [1, 16] (cells of a 4 x 4 grid)")
+        require(s, self, ("max_hamming",), lambda v: 0 <= v <= 256, "in [0, 256] bits")
+        require(s, self, ("ratio_test",), lambda v: 0 < v <= 1, "in (0, 1]")
+        require(s, self, ("ransac_confidence",), lambda v: 0 < v < 1, "in (0, 1)")
+        require(s, self, ("max_depth_m", "ransac_reprojection_px", "max_mean_reprojection_px",
+                          "max_pose_disagreement_m", "max_pose_disagreement_deg", "sigma_rot_rad", "sigma_trans_m"),
+                lambda v: v > 0, "> 0")
 
 
 @dataclass
@@ -153,129 +149,7 @@ class LoopResult:
     verified: tuple[int, int] | None = None  # (match kf, inliers) of the best verified candidate
     reason: str = ""
     ms: float = 0.0
-
-
-def make_descriptor(patch_px: int = 19) -> cv2.ORB:
-    """The ORB descriptor extractor of loop closure (and of the vocabulary training).
-
-    Used through :func:`describe` only: descriptors are computed at given pixels, one
-    pyramid level, upright (angle 0), ``patch_px`` x ``patch_px`` patch.
-    """
-    return cv2.ORB_create(nfeatures=1, nlevels=1, edgeThreshold=patch_px, patchSize=patch_px)
-
-
-def describe(orb: cv2.ORB, image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Upright ORB descriptors at given pixels.
-
-    Args:
-        orb: from :func:`make_descriptor`; image: (H, W) uint8 rectified left image.
-        uv: (N, 2) pixels [px] (e.g. the frontend's tracks).
-    Returns:
-        ((M,) indices into ``uv`` of the pixels far enough from the border to be described,
-        (M, 32) uint8 descriptors).
-    """
-    uv = np.asarray(uv, np.float32).reshape(-1, 2)
-    b = orb.getEdgeThreshold()
-    h, w = image.shape
-    # OpenCV drops pixels whose rounded position is within the border; filter (a bit more strictly) first
-    idx = np.flatnonzero((uv[:, 0] >= b) & (uv[:, 0] < w - b - 0.5) & (uv[:, 1] >= b) & (uv[:, 1] < h - b - 0.5))
-    if not len(idx):
-        return idx, np.zeros((0, 32), np.uint8)
-    kps, desc = orb.compute(image, cv2.KeyPoint.convert(uv[idx], float(orb.getPatchSize())))
-    if desc is None:
-        return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
-    if len(kps) != len(idx):  # not expected: map the described keypoints back by position
-        where = {(float(x), float(y)): i for i, (x, y) in zip(idx.tolist(), uv[idx].tolist())}
-        idx = np.array([where[k.pt] for k in kps], np.int64)
-    return idx, desc
-
-
-def extra_corners(fast: cv2.FastFeatureDetector, image: np.ndarray, uv_tracks: np.ndarray, n: int,
-                  cell_px: int = 4) -> np.ndarray:
-    """The ``n`` strongest FAST corners of ``image`` that are not already tracks.
-
-    Args:
-        fast: a FAST detector (non-maximum suppression on); image: (H, W) uint8 rectified left image.
-        uv_tracks: (K, 2) track pixels [px]; a corner in the same ``cell_px`` square as a track is dropped.
-    Returns:
-        (M, 2) float32 pixels [px], M <= n, strongest first.
-    """
-    if n <= 0:
-        return np.zeros((0, 2), np.float32)
-    uv = fast_strongest_first(fast, image)
-    h, w = image.shape
-    occupied = np.zeros((h // cell_px + 1, w // cell_px + 1), bool)
-    tq = np.clip(np.asarray(uv_tracks, np.float64).reshape(-1, 2) // cell_px, 0, None).astype(np.int64)
-    tq = tq[(tq[:, 0] < occupied.shape[1]) & (tq[:, 1] < occupied.shape[0])]
-    occupied[tq[:, 1], tq[:, 0]] = True
-    q = (uv // cell_px).astype(np.int64)
-    return uv[~occupied[q[:, 1], q[:, 0]]][:n]
-
-
-class InvertedIndex:
-    """Word -> keyframes posting lists with TF-IDF weights; L1 scoring (DBoW2), vectorised.
-
-    Entries (word, keyframe, weight) live in arrays sorted by word (looked up with
-    ``searchsorted``) plus a short unsorted tail of recent additions, merged into the sorted
-    part once it holds ``merge_entries`` entries, so a query costs O(matching entries) and an
-    addition O(1) amortised.
-    """
-
-    def __init__(self, num_words: int, merge_entries: int = 20000) -> None:
-        self._num_words = num_words
-        self._merge = merge_entries
-        self._w = np.zeros(0, np.int64)
-        self._kf = np.zeros(0, np.int64)
-        self._x = np.zeros(0)
-        self._tail: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        self._tail_len = 0
-        self._n = 0
-
-    def __len__(self) -> int:
-        return self._n
-
-    def add(self, kf: int, words: np.ndarray, weights: np.ndarray) -> None:
-        """Index keyframe ``kf``: (M,) word ids and their (M,) weights."""
-        words = np.asarray(words, np.int64)
-        self._tail.append((words, np.full(len(words), kf, np.int64), np.asarray(weights, np.float64)))
-        self._tail_len += len(words)
-        self._n += 1
-        if self._tail_len >= self._merge:
-            w, k, x = (np.concatenate([a, *t]) for a, *t in zip((self._w, self._kf, self._x), *self._tail))
-            order = np.argsort(w, kind="stable")
-            self._w, self._kf, self._x = w[order], k[order], x[order]
-            self._tail, self._tail_len = [], 0
-
-    def query(self, words: np.ndarray, weights: np.ndarray) -> dict[int, float]:
-        """L1 scores in [0, 1] of every indexed keyframe sharing a word with the query."""
-        words = np.asarray(words, np.int64)
-        weights = np.asarray(weights, np.float64)
-        lo = np.searchsorted(self._w, words, "left")
-        cnt = np.searchsorted(self._w, words, "right") - lo
-        start = np.cumsum(cnt) - cnt
-        idx = np.arange(int(cnt.sum())) - np.repeat(start - lo, cnt)
-        kfs, wq, wd = [self._kf[idx]], [np.repeat(weights, cnt)], [self._x[idx]]
-        if self._tail:
-            tw, tk, tx = (np.concatenate(c) for c in zip(*self._tail))
-            dense = np.zeros(self._num_words)
-            dense[words] = weights
-            hit = dense[tw] != 0
-            kfs.append(tk[hit]), wq.append(dense[tw[hit]]), wd.append(tx[hit])
-        k, a, b = np.concatenate(kfs), np.concatenate(wq), np.concatenate(wd)
-        if not len(k):
-            return {}
-        uniq, inv = np.unique(k, return_inverse=True)
-        s = np.bincount(inv, weights=np.abs(a) + np.abs(b) - np.abs(a - b)) * 0.5
-        return dict(zip(uniq.tolist(), s.tolist()))
-
-
-def l1_score(words_a: np.ndarray, w_a: np.ndarray, words_b: np.ndarray, w_b: np.ndarray) -> float:
-    """DBoW2 L1 score of two L1-normalised bags of words."""
-    common, ia, ib = np.intersect1d(words_a, words_b, return_indices=True)
-    if not len(common):
-        return 0.0
-    a, b = w_a[ia], w_b[ib]
-    return float(0.5 * np.sum(np.abs(a) + np.abs(b) - np.abs(a - b)))
+    map: "LoopResult | None" = None  # the same against a loaded map (``loop`` then names a map keyframe)
 
 
 class LoopDetector:
@@ -290,30 +164,57 @@ class LoopDetector:
 
     def __init__(self, camera: RectifiedStereoCamera, cfg: LoopConfig | None = None,
                  vocabulary: Vocabulary | None = None, seed: int = 0) -> None:
-        self.cfg = (cfg or LoopConfig()).validated()
+        self.cfg = cfg or LoopConfig()
         self.camera = camera
         self.voc = vocabulary or Vocabulary.load(Path(self.cfg.vocabulary) if self.cfg.vocabulary else DEFAULT_PATH)
         self._orb = make_descriptor(self.cfg.descriptor_patch_px)
         self._fast = cv2.FastFeatureDetector_create(self.cfg.extra_fast_threshold, nonmaxSuppression=True)
-        self._d_min = camera.fx * camera.baseline_m / self.cfg.max_depth_m  # disparity range [px]
-        self._d_max = camera.fx * camera.baseline_m / self.cfg.min_depth_m
+        self._d_min = camera.disparity(self.cfg.max_depth_m)  # smallest disparity of a 3-D point [px]
         self._K = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], np.float64)
         self._T_B_Rl = np.asarray(camera.T_B_Rl, np.float64)
-        self._index = InvertedIndex(self.voc.num_words)
-        self._kfs: dict[int, KeyframeFeatures] = {}
+        self._own = Database(InvertedIndex(self.voc.num_words))
+        self._map: Database | None = None
         self._pending: list[KeyframeFeatures] = []  # not yet old enough to be candidates
         self._prev: KeyframeFeatures | None = None
-        self._recent_matches: list[tuple[int, int]] = []  # (query kf, match t_ns) of the last verified queries
-        self._last_loop_kf: int | None = None
         self._seed = seed
         self.ms_extract: list[float] = []
         self.ms_query: list[float] = []
         self.ms_total: list[float] = []
         self.ms_cpu: list[float] = []  # CPU time of the calling thread (excludes waiting for the CPU or the GIL)
-        self.candidates = 0
-        self.verified = 0
-        self.rejected = 0
-        self.rejections: dict[str, int] = {}
+
+    @property
+    def candidates(self) -> int:
+        """Queries of this run's keyframes that had a candidate above the score thresholds."""
+        return self._own.candidates
+
+    @property
+    def verified(self) -> int:
+        return self._own.verified
+
+    @property
+    def rejected(self) -> int:
+        return self._own.rejected
+
+    @property
+    def rejections(self) -> dict[str, int]:
+        return self._own.rejections
+
+    # ------------------------------------------------------------------ a loaded map
+    def set_map(self, keyframes: list[KeyframeFeatures]) -> None:
+        """Make the keyframes of a saved map (another session) candidates of every later query.
+
+        Their ``kf`` are map keyframe indices; the recent-keyframe gap (``min_gap_s``) does not
+        apply across sessions, every other check does (scores, both-way PnP, consistency).
+        """
+        db = Database(InvertedIndex(self.voc.num_words))
+        for f in keyframes:
+            db.index.add(f.kf, f.words, f.weights)
+            db.kfs[f.kf] = f
+        self._map = db
+
+    def keyframe_features(self) -> list[KeyframeFeatures]:
+        """This run's keyframe features, in keyframe order (what a saved map keeps)."""
+        return [self._own.kfs[k] for k in sorted(self._own.kfs)]
 
     # ------------------------------------------------------------------ features
     def features(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations) -> KeyframeFeatures:
@@ -333,28 +234,37 @@ class LoopDetector:
         d = np.full(len(idx), np.nan)
         d[is_track] = uv[is_track, 0] - obs.uv_right[idx[is_track], 0]
         with np.errstate(invalid="ignore"):
-            ok = np.isfinite(d) & (d >= self._d_min) & (d <= self._d_max)
+            ok = np.isfinite(d) & (d >= self._d_min)
         p = np.full((len(uv), 3), np.nan)
         p[ok] = self.camera.backproject(uv[ok], d[ok])
         words, weights = self.voc.bow(desc)
         return KeyframeFeatures(kf, int(t_ns), uv.astype(np.float32), desc, p, words, weights)
 
     # ------------------------------------------------------------------ main step
-    def process(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations) -> LoopResult:
-        """Add keyframe ``kf`` (rectified left image + its frontend observations) and look for a loop."""
+    def process(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations,
+                lift_gap_before_ns: int | None = None) -> LoopResult:
+        """Add keyframe ``kf`` (rectified left image + its frontend observations) and look for a loop.
+
+        ``lift_gap_before_ns``: keyframes at or before this time [ns] are candidates now, whatever
+        their age (after a tracking loss the keyframes from before it are where the run relocalises).
+        """
         tic, cpu = time.perf_counter(), time.thread_time()
         cfg = self.cfg
         f = self.features(kf, t_ns, left, obs)
         t_feat = time.perf_counter()
         self.ms_extract.append((t_feat - tic) * 1e3)
-        # keyframes old enough become candidates
-        gap_ns = int(cfg.min_gap_s * 1e9)
-        while self._pending and self._pending[0].t_ns <= f.t_ns - gap_ns:
+        # keyframes old enough (or from before a loss) become candidates
+        old_ns = f.t_ns - int(cfg.min_gap_s * 1e9)
+        if lift_gap_before_ns is not None:
+            old_ns = max(old_ns, int(lift_gap_before_ns))
+        while self._pending and self._pending[0].t_ns <= old_ns:
             old = self._pending.pop(0)
-            self._index.add(old.kf, old.words, old.weights)
-        result = self._detect(f)
+            self._own.index.add(old.kf, old.words, old.weights)
+        result = self._detect(f, self._own)
+        if self._map is not None:
+            result.map = self._detect(f, self._map)
         self._pending.append(f)
-        self._kfs[kf] = f
+        self._own.kfs[kf] = f
         self._prev = f
         toc = time.perf_counter()
         self.ms_query.append((toc - t_feat) * 1e3)
@@ -363,30 +273,30 @@ class LoopDetector:
         result.ms = (toc - tic) * 1e3
         return result
 
-    def _detect(self, f: KeyframeFeatures) -> LoopResult:
+    def _detect(self, f: KeyframeFeatures, db: Database) -> LoopResult:
         cfg = self.cfg
         # right after an accepted loop no loop can be accepted: skip the query, except for the last
         # keyframes of that gap, which start the temporal-consistency chain of the next loop
         quiet_kf = cfg.min_loop_separation_kf - (cfg.consistency - 1)
-        if self._last_loop_kf is not None and f.kf - self._last_loop_kf <= quiet_kf:
-            self._recent_matches.clear()
+        if db.last_loop_kf is not None and f.kf - db.last_loop_kf <= quiet_kf:
+            db.recent.clear()
             return LoopResult(None, reason="too close to the last accepted loop")
-        if not len(self._index) or not len(f.words):
-            self._recent_matches.clear()
+        if not len(db.index) or not len(f.words):
+            db.recent.clear()
             return LoopResult(None, reason="no candidates")
-        scores = self._index.query(f.words, f.weights)
+        scores = db.index.query(f.words, f.weights)
         expected = (l1_score(f.words, f.weights, self._prev.words, self._prev.weights)
                     if self._prev is not None else 0.0)
         thresh = max(cfg.min_score, cfg.min_relative_score * expected)
         ranked = sorted(((s, k) for k, s in scores.items() if s >= thresh), reverse=True)[:cfg.max_candidates]
         if not ranked:
-            self._recent_matches.clear()
+            db.recent.clear()
             return LoopResult(None, reason="no candidate above the score threshold")
-        self.candidates += 1
+        db.candidates += 1
         best: tuple[np.ndarray, int, float, int] | None = None
         reason = ""
         for s, k in ranked:
-            T, inliers, why = self.verify(f, self._kfs[k])
+            T, inliers, why = self.verify(f, db.kfs[k])
             if T is None:
                 reason = why
                 continue
@@ -394,22 +304,22 @@ class LoopDetector:
                 best = (T, inliers, s, k)
         cands = [(k, s) for s, k in ranked]
         if best is None:
-            self.rejected += 1
-            self.rejections[reason] = self.rejections.get(reason, 0) + 1
-            self._recent_matches.clear()
+            db.rejected += 1
+            db.rejections[reason] = db.rejections.get(reason, 0) + 1
+            db.recent.clear()
             return LoopResult(None, cands, reason=reason)
         T_match_query, inliers, score, k = best
-        self.verified += 1
-        match_t = self._kfs[k].t_ns
+        db.verified += 1
+        match_t = db.kfs[k].t_ns
         window = int(cfg.consistency_window_s * 1e9)
         # the chain of consecutive keyframes whose verified matches agree in time
-        chain = [m for m in self._recent_matches if abs(m[1] - match_t) <= window]
-        self._recent_matches = chain[-(cfg.consistency - 1):] + [(f.kf, match_t)] if cfg.consistency > 1 else []
+        chain = [m for m in db.recent if abs(m[1] - match_t) <= window]
+        db.recent = chain[-(cfg.consistency - 1):] + [(f.kf, match_t)] if cfg.consistency > 1 else []
         if cfg.consistency > 1 and len(chain) < cfg.consistency - 1:
             return LoopResult(None, cands, verified=(k, inliers), reason="waiting for temporal consistency")
-        if self._last_loop_kf is not None and f.kf - self._last_loop_kf <= cfg.min_loop_separation_kf:
+        if db.last_loop_kf is not None and f.kf - db.last_loop_kf <= cfg.min_loop_separation_kf:
             return LoopResult(None, cands, verified=(k, inliers), reason="too close to the last accepted loop")
-        self._last_loop_kf = f.kf
+        db.last_loop_kf = f.kf
         scale = np.sqrt(cfg.min_inliers / inliers)
         sig = np.r_[np.full(3, cfg.sigma_rot_rad), np.full(3, cfg.sigma_trans_m)] * scale
         loop = LoopConstraint(query_kf=f.kf, match_kf=k, T_match_query=T_match_query, num_inliers=int(inliers),
@@ -509,11 +419,12 @@ class LoopDetector:
 
         Measured against ``SOLVEPNP_AP3P`` / ``EPNP`` RANSAC on the candidates of a semi-real V1_01
         run: 2x faster at the same 200 iterations and more candidates reach the inlier minimum.
+        Iterations and confidence: ``ransac_max_iterations``, ``ransac_confidence``.
         """
         p = cv2.UsacParams()
-        p.maxIterations = 200
+        p.maxIterations = self.cfg.ransac_max_iterations
         p.threshold = self.cfg.ransac_reprojection_px
-        p.confidence = 0.999
+        p.confidence = self.cfg.ransac_confidence
         p.sampler = cv2.SAMPLING_UNIFORM
         p.score = cv2.SCORE_METHOD_MSAC
         p.loMethod = cv2.LOCAL_OPTIM_NULL
@@ -527,7 +438,8 @@ class LoopDetector:
     # ------------------------------------------------------------------ statistics
     def stats(self) -> dict:
         """Counts and timings [ms] (JSON-serialisable)."""
-        return {"keyframes": len(self._kfs), "queries_with_candidates": self.candidates,
-                "verified": self.verified, "rejected": self.rejected, "rejections": dict(self.rejections),
-                "ms_features": summarize(self.ms_extract), "ms_recognition_verification": summarize(self.ms_query),
-                "ms_total": summarize(self.ms_total), "ms_total_cpu": summarize(self.ms_cpu)}
+        map_stats = None if self._map is None else {"keyframes": len(self._map.kfs)} | self._map.stats()
+        return {"keyframes": len(self._own.kfs)} | self._own.stats() | {
+            "map": map_stats,
+            "ms_features": summarize(self.ms_extract), "ms_recognition_verification": summarize(self.ms_query),
+            "ms_total": summarize(self.ms_total), "ms_total_cpu": summarize(self.ms_cpu)}

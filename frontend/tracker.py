@@ -1,14 +1,21 @@
 """The stereo KLT tracker: raw stereo frames in, :class:`FrameObservations` out.
 
-Per frame: rectify both images (maps computed once) -> KLT previous -> current
-left image, started at the gyro rotation prediction ``K R_cur_prev K^-1 uv_prev``
-when a rotation is given, with a forward-backward check -> geometric RANSAC
-(:class:`OutlierRejection`; PnP against the stereo points of the last stereo frame)
--> end tracks older than ``max_track_age`` -> re-detect in under-filled grid cells
--> keyframe decision -> KLT left -> right stereo match (same-row start, epipolar,
-disparity and left-right checks), on every frame, or on keyframes only with
-``stereo_on_keyframes_only`` (non-keyframes then carry NaN right pixels). Every pixel
-in the output is in the *rectified* images.
+KLT runs on the *raw* (distorted) images; each track keeps its raw pixel (what KLT follows)
+and its rectified pixel (what every check and the output use), mapped point by point
+(:class:`~vio.frontend.rectify.Rectifier`), which costs far less than rectifying two whole
+images per frame. Only the left image is rectified, and only on frames that need it:
+re-detection (corners are found in the rectified image) and keyframes (loop closure
+describes it; it travels in ``FrameObservations.image_left``).
+
+Per frame: KLT previous -> current raw left image, started at the gyro rotation prediction
+``K R_cur_prev K^-1 uv_prev`` plus the track's last parallax flow, with a forward-backward
+check -> geometric RANSAC (:class:`OutlierRejection`; PnP against the stereo points of the
+last stereo frame) -> end tracks older than ``max_track_age`` -> re-detect in under-filled
+grid cells -> keyframe decision -> KLT left -> right stereo match (start on the same
+rectified row at the last disparity; epipolar, disparity and left-right checks in rectified
+pixels), on every frame, or on keyframes only with ``stereo_on_keyframes_only``
+(non-keyframes then carry NaN right pixels). Every pixel in the output is in the
+*rectified* images.
 
 Track history stays here; the backend sees only the per-frame batch.
 """
@@ -17,6 +24,8 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -24,15 +33,17 @@ from vio.errors import VioError
 from vio.frontend.config import FrontendConfig, OutlierRejection
 from vio.frontend.features import detect_features
 from vio.frontend.keyframes import KeyframeDecision, KeyframeSelector
-from vio.frontend.klt import disparity_range_px, match_brightness, match_stereo, mean_std, track_temporal
+from vio.frontend.klt import inside, match_brightness, match_stereo, mean_std, track_temporal
 from vio.frontend.outliers import (apply_homography, check_with_pose, reject_fundamental, reject_pnp,
-                                   reject_rotation_2pt, rotation_homography)
+                                   reject_rotation_2pt, rigid_inverse)
 from vio.frontend.rectify import Rectifier
+from vio.frontend.tracks import Tracks
 from vio.stats import summarize
 from vio.types import (FrameObservations, RectifiedStereoCamera, StereoFrame, StereoRectification, StereoRig,
                        TrackingStatus)
 
 STAGES = ("remap", "klt", "ransac", "detect", "stereo", "keyframe", "total")
+T = TypeVar("T")
 
 
 class StereoTracker:
@@ -40,33 +51,31 @@ class StereoTracker:
 
     Args:
         rig: calibrated stereo rig (raw cameras, with distortion).
-        cfg: frontend parameters (validated here).
+        cfg: frontend parameters.
     """
 
     def __init__(self, rig: StereoRig, cfg: FrontendConfig | None = None) -> None:
-        self.cfg = (cfg or FrontendConfig()).validated()
+        self.cfg = cfg or FrontendConfig()
         self._rectifier = Rectifier(rig, fast=self.cfg.fast_remap)
         cam = self._rectifier.camera
         self._K = np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
+        self._K_inv = np.linalg.inv(self._K)
         self._R_B_Rl = np.asarray(cam.T_B_Rl)[:3, :3]
         self._size = (cam.width, cam.height)
-        self._disp_range = disparity_range_px(cam.fx, cam.baseline_m, self.cfg)
+        self._disp_range = cam.disparity_range(self.cfg.min_depth_m, self.cfg.max_depth_m)
         self._disp_nominal = float(np.sqrt(self._disp_range[0] * self._disp_range[1]))
         self._keyframes = KeyframeSelector(self.cfg, self._K)
         self._next_id = 0
         self._frames_since_detect = self.cfg.redetect_interval  # detect on the first frame
         self._count_after_detect = 0
         # state of the previous frame
-        self._img_prev = None
-        self._ids = np.zeros(0, np.int64)
-        self._uv = np.zeros((0, 2), np.float32)
-        self._age = np.zeros(0, np.int64)
-        self._disp = np.zeros(0)  # last measured disparity [px], NaN where never matched
-        self._p_ref = np.zeros((0, 3))  # stereo point in the reference camera [m], NaN where none
-        self._stereo_fail = np.zeros(0, np.int64)  # consecutive frames without a stereo match
+        self._img_prev: np.ndarray | None = None  # raw left image
+        self._left_rect: np.ndarray | None = None  # rectified left image of the current frame, when made
+        self._tracks = Tracks.empty()
         self._T_prev_ref: np.ndarray | None = None  # previous camera <- reference camera (last stereo frame)
         # statistics
-        self._ms: dict[str, list[float]] = defaultdict(list)
+        self._ms: dict[str, list[float]] = defaultdict(list)  # wall time per stage [ms]
+        self._ms_cpu: dict[str, list[float]] = defaultdict(list)  # thread CPU time per stage [ms]
         self._n_tracks: list[int] = []
         self._n_stereo: list[int] = []
         self._n_new: list[int] = []
@@ -74,7 +83,6 @@ class StereoTracker:
         self._n_keyframes = 0
         self._status_counts = {s.value: 0 for s in TrackingStatus}
         self.last_decision: KeyframeDecision | None = None
-        self.last_left: np.ndarray | None = None  # the last rectified left image (loop closure describes it)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -102,132 +110,171 @@ class StereoTracker:
                 one (gyro-integrated), ``p_Bprev = R_Bprev_Bcur p_Bcur``; seeds KLT and the
                 2-point RANSAC.
         Returns:
-            FrameObservations in rectified pixels.
+            FrameObservations in rectified pixels; ``image_left`` is the rectified left image on the
+            frames that needed it (keyframes, re-detection), else None (see :meth:`rectify_left`).
         """
         cfg = self.cfg
-        t_start = time.perf_counter()
-        ms = {}
-        t = t_start
-
-        def lap(name: str) -> None:
-            nonlocal t
-            now = time.perf_counter()
-            ms[name] = (now - t) * 1e3
-            t = now
-
+        laps = _Laps()
         if frame.right.shape != frame.left.shape:
             raise VioError(f"frontend: left {frame.left.shape} and right {frame.right.shape} images differ in size")
-        left = self._rectifier.remap(frame.left, 0)
-        self.last_left = left
-        lap("remap")
+        left = self._rectifier.check(frame.left)
+        self._rectifier.check(frame.right)
+        self._left_rect = None
         stats_left = mean_std(left) if cfg.gain_compensation else None
+        R_cur_prev = self._camera_rotation(R_Bprev_Bcur)
+        laps.lap("remap")
 
-        if R_Bprev_Bcur is not None:
-            R_Bprev_Bcur = np.asarray(R_Bprev_Bcur, np.float64)
-            if R_Bprev_Bcur.shape != (3, 3) or not np.all(np.isfinite(R_Bprev_Bcur)):
-                raise VioError(f"frontend: R_Bprev_Bcur must be a finite 3x3 rotation, got shape {R_Bprev_Bcur.shape}")
-        R_cur_prev = None if R_Bprev_Bcur is None else self.rotation_to_camera(R_Bprev_Bcur)
-        ids, uv, age, disp, p_ref = self._ids, self._uv, self._age, self._disp, self._p_ref
-        stereo_fail = self._stereo_fail
-        uv_prev_kept = uv
-        if self._img_prev is not None and len(ids):
-            guess = uv if R_cur_prev is None else apply_homography(
-                rotation_homography(self._K, R_cur_prev), uv).astype(np.float32)
-            prev = self._img_prev if stats_left is None else match_brightness(self._img_prev, stats_left)
-            uv_cur, ok = track_temporal(prev, left, uv, guess, cfg, self._size, predicted=R_cur_prev is not None)
-            ids, uv, age, disp, p_ref, uv_prev_kept = ids[ok], uv_cur[ok], age[ok] + 1, disp[ok], p_ref[ok], uv[ok]
-            stereo_fail = stereo_fail[ok]
-        else:
-            ids, uv, age, disp, p_ref = ids[:0], uv[:0], age[:0], disp[:0], p_ref[:0]
-            stereo_fail = stereo_fail[:0]
-            uv_prev_kept = uv_prev_kept[:0]
-        lap("klt")
-
-        keep, T_cur_ref, R_est = self._reject(uv_prev_kept, uv, p_ref, R_cur_prev)
-        n_rejected = int((~keep).sum())
-        keep &= age <= cfg.max_track_age
-        ids, uv, age, disp, p_ref = ids[keep], uv[keep], age[keep], disp[keep], p_ref[keep]
-        stereo_fail = stereo_fail[keep]
-        self._T_prev_ref = T_cur_ref
-        lap("ransac")
-
-        n_new = 0
-        self._frames_since_detect += 1
-        if len(ids) < cfg.redetect_fraction * cfg.max_features and (
-                len(ids) < cfg.min_tracks_ok
-                or len(ids) < cfg.redetect_fraction * self._count_after_detect
-                or self._frames_since_detect >= cfg.redetect_interval):
-            new_uv = detect_features(left, uv, cfg)
-            n_new = len(new_uv)
-            if n_new:
-                new_ids = np.arange(self._next_id, self._next_id + n_new, dtype=np.int64)
-                self._next_id += n_new
-                ids = np.concatenate([ids, new_ids])
-                uv = np.concatenate([uv, new_uv.astype(np.float32)])
-                age = np.concatenate([age, np.zeros(n_new, np.int64)])
-                disp = np.concatenate([disp, np.full(n_new, np.nan)])
-                p_ref = np.concatenate([p_ref, np.full((n_new, 3), np.nan)])
-                stereo_fail = np.concatenate([stereo_fail, np.zeros(n_new, np.int64)])
-            self._frames_since_detect = 0
-            self._count_after_detect = len(ids)
-        lap("detect")
-
-        n = len(ids)
-        if n < cfg.min_tracks_lost:
-            status = TrackingStatus.LOST
-        elif n < cfg.min_tracks_ok:
-            status = TrackingStatus.FEW_FEATURES
-        else:
-            status = TrackingStatus.OK
-        decision = self._keyframes.decide(frame.t_ns, ids, uv, R_est if R_est is not None else R_cur_prev,
-                                          status is not TrackingStatus.OK)
+        uv_prev = self._track_temporal(left, R_cur_prev, stats_left)
+        laps.lap("klt")
+        n_rejected, R_est = self._reject_outliers(uv_prev, R_cur_prev)
+        laps.lap("ransac")
+        n_new = self._redetect(frame.left, laps)
+        laps.lap("detect")
+        status = self._status(len(self._tracks))
+        decision = self._keyframes.decide(frame.t_ns, self._tracks.ids, self._tracks.uv,
+                                          R_est if R_est is not None else R_cur_prev, status is not TrackingStatus.OK)
         self.last_decision = decision
-        lap("keyframe")
-
-        uv_right = np.full((n, 2), np.nan)
-        right_remap_ms = 0.0
+        if decision.is_keyframe and self._left_rect is None:  # loop closure describes keyframes
+            self._left_rect = laps.timed("remap", lambda: self.rectify_left(frame.left))
+        laps.lap("keyframe")
+        uv_right = np.full((len(self._tracks), 2), np.nan)
         if decision.is_keyframe or not cfg.stereo_on_keyframes_only:
-            t_remap = time.perf_counter()
-            right = self._rectifier.remap(frame.right, 1)  # only needed here
-            right_remap_ms = (time.perf_counter() - t_remap) * 1e3
-            known = np.isfinite(disp)
-            # new features start at the median disparity of the matched ones, else at the geometric-mean depth
-            fallback = float(np.median(disp[known])) if known.any() else self._disp_nominal
-            guess_d = np.where(known, disp, fallback)
-            # keyframes try every track; other frames skip tracks whose last matches failed, but retry
-            # them every stereo_retry_interval frames
-            attempt = ((stereo_fail < cfg.stereo_skip_after_failures)
-                       | (stereo_fail % cfg.stereo_retry_interval == 0) | decision.is_keyframe)
-            right_matched = right if stats_left is None else match_brightness(right, stats_left)
-            uv_right[attempt] = match_stereo(left, right_matched, uv[attempt], guess_d[attempt], self._disp_range,
-                                             cfg, self._size, prior_known=known[attempt])
-            matched = np.isfinite(uv_right[:, 0])
-            stereo_fail = np.where(matched, 0, stereo_fail + 1)
-            disp = np.where(matched, uv[:, 0] - uv_right[:, 0], disp)
-            # this frame becomes the PnP reference: its stereo points, pose identity
-            p_ref = np.full((n, 3), np.nan)
-            p_ref[matched] = self.camera.backproject(uv[matched], disp[matched])
-            self._T_prev_ref = np.eye(4)
-        lap("stereo")
-        ms["stereo"] -= right_remap_ms
-        ms["remap"] += right_remap_ms
+            uv_right = self._match_stereo(frame.right, left, decision.is_keyframe, stats_left)
+        laps.lap("stereo")
+        self._img_prev = left
 
-        self._img_prev, self._ids, self._uv, self._age, self._disp, self._p_ref = left, ids, uv, age, disp, p_ref
-        self._stereo_fail = stereo_fail
-        ms["total"] = (time.perf_counter() - t_start) * 1e3
-        for k, v in ms.items():
-            self._ms[k].append(v)
-        self._n_tracks.append(n)
-        self._n_stereo.append(int(np.isfinite(uv_right[:, 0]).sum()))
+        tracks = self._tracks
+        self._record(laps.finish(), len(tracks), int(np.isfinite(uv_right[:, 0]).sum()), n_new, n_rejected,
+                     decision.is_keyframe, status)
+        return FrameObservations(
+            t_ns=int(frame.t_ns), track_ids=tracks.ids.copy(), uv_left=tracks.uv.copy(),
+            uv_right=uv_right, is_keyframe=decision.is_keyframe, status=status,
+            R_Cprev_Ccur=None if R_est is None else R_est.T.copy(), image_left=self._left_rect,
+        )
+
+    def rectify_left(self, image: np.ndarray) -> np.ndarray:
+        """The rectified (H, W) uint8 left image of a raw left image (what loop closure describes)."""
+        return self._rectifier.remap(image, 0)
+
+    # ------------------------------------------------------------------ steps
+    def _camera_rotation(self, R_Bprev_Bcur: np.ndarray | None) -> np.ndarray | None:
+        """Checked (3, 3) gyro body rotation prev -> cur  ->  rectified-camera ``R_cur_prev`` (or None)."""
+        if R_Bprev_Bcur is None:
+            return None
+        R_Bprev_Bcur = np.asarray(R_Bprev_Bcur, np.float64)
+        if R_Bprev_Bcur.shape != (3, 3) or not np.all(np.isfinite(R_Bprev_Bcur)):
+            raise VioError(f"frontend: R_Bprev_Bcur must be a finite 3x3 rotation, got shape {R_Bprev_Bcur.shape}")
+        return self.rotation_to_camera(R_Bprev_Bcur)
+
+    def _track_temporal(self, left: np.ndarray, R_cur_prev: np.ndarray | None,
+                        stats_left: tuple[float, float] | None) -> np.ndarray:
+        """KLT of the tracks from the previous into the current raw left image.
+
+        The start is the gyro rotation prediction plus the track's last parallax flow, both in
+        rectified pixels, mapped into the raw image. Keeps the tracks that passed (inside both the
+        raw and the rectified image), moved and one frame older; returns their (N, 2) previous
+        rectified pixels [px].
+        """
+        tracks = self._tracks
+        if self._img_prev is None or not len(tracks):
+            self._tracks = tracks.keep(np.zeros(len(tracks), bool))
+            return tracks.uv[:0]
+        uv = tracks.uv
+        rotated = uv if R_cur_prev is None else apply_homography(self._K @ R_cur_prev @ self._K_inv, uv)
+        guess = rotated + tracks.flow if self.cfg.klt_flow_prediction else rotated
+        prev = (self._img_prev if stats_left is None
+                else match_brightness(self._img_prev, stats_left, self.cfg.gain_min_change))
+        raw_cur, ok = track_temporal(prev, left, tracks.uv_raw, self._rectifier.to_raw(guess, 0), self.cfg,
+                                     self._size, predicted=R_cur_prev is not None)
+        moved = tracks.keep(ok)
+        moved.uv_raw, moved.uv = raw_cur[ok], self._rectifier.to_rect(raw_cur[ok], 0)
+        kept = inside(moved.uv, *self._size)
+        moved.age, moved.flow = moved.age + 1, moved.uv - rotated[ok]
+        self._tracks = moved.keep(kept)
+        return uv[ok][kept]
+
+    def _reject_outliers(self, uv_prev: np.ndarray, R_cur_prev: np.ndarray | None) -> tuple[int, np.ndarray | None]:
+        """Geometric RANSAC of the temporal tracks, then the end of tracks older than ``max_track_age``.
+
+        Returns (number rejected by RANSAC, (3, 3) PnP rotation ``R_cur_prev`` or None).
+        """
+        tracks = self._tracks
+        keep, T_cur_ref, R_est = self._reject(uv_prev, tracks.uv, tracks.p_ref, R_cur_prev)
+        n_rejected = int((~keep).sum())
+        keep &= tracks.age <= self.cfg.max_track_age
+        self._tracks = tracks.keep(keep)
+        self._T_prev_ref = T_cur_ref
+        return n_rejected, R_est
+
+    def _redetect(self, left_raw: np.ndarray, laps: "_Laps") -> int:
+        """New corners in under-filled grid cells of the rectified left image when the track count calls
+        for it; returns how many."""
+        cfg = self.cfg
+        n = len(self._tracks)
+        self._frames_since_detect += 1
+        if not (n < cfg.redetect_fraction * cfg.max_features and (
+                n < cfg.min_tracks_ok
+                or n < cfg.redetect_fraction * self._count_after_detect
+                or self._frames_since_detect >= cfg.redetect_interval)):
+            return 0
+        self._left_rect = laps.timed("remap", lambda: self.rectify_left(left_raw))
+        new_uv = detect_features(self._left_rect, self._tracks.uv, cfg)
+        n_new = len(new_uv)
+        if n_new:
+            self._tracks = self._tracks.extend(np.arange(self._next_id, self._next_id + n_new, dtype=np.int64),
+                                               new_uv, self._rectifier.to_raw(new_uv, 0))
+            self._next_id += n_new
+        self._frames_since_detect = 0
+        self._count_after_detect = len(self._tracks)
+        return n_new
+
+    def _status(self, n: int) -> TrackingStatus:
+        if n < self.cfg.min_tracks_lost:
+            return TrackingStatus.LOST
+        if n < self.cfg.min_tracks_ok:
+            return TrackingStatus.FEW_FEATURES
+        return TrackingStatus.OK
+
+    def _match_stereo(self, right_raw: np.ndarray, left_raw: np.ndarray, is_keyframe: bool,
+                      stats_left: tuple[float, float] | None) -> np.ndarray:
+        """Left -> right KLT of the tracks in the raw images; this frame becomes the PnP reference.
+
+        Returns (N, 2) rectified right pixels [px], NaN where unmatched or not attempted.
+        """
+        cfg = self.cfg
+        tracks = self._tracks
+        known = np.isfinite(tracks.disp)
+        # new features start at the median disparity of the matched ones, else at the geometric-mean depth
+        fallback = float(np.median(tracks.disp[known])) if known.any() else self._disp_nominal
+        guess_d = np.where(known, tracks.disp, fallback)
+        # keyframes try every track; other frames skip tracks whose last matches failed, but retry
+        # them every stereo_retry_interval frames
+        attempt = ((tracks.stereo_fail < cfg.stereo_skip_after_failures)
+                   | (tracks.stereo_fail % cfg.stereo_retry_interval == 0) | is_keyframe)
+        right = right_raw if stats_left is None else match_brightness(right_raw, stats_left, cfg.gain_min_change)
+        uv_right = np.full((len(tracks), 2), np.nan)
+        uv_right[attempt] = match_stereo(left_raw, right, tracks.uv[attempt], tracks.uv_raw[attempt],
+                                         guess_d[attempt], self._disp_range, cfg, self._rectifier,
+                                         prior_known=known[attempt])
+        matched = np.isfinite(uv_right[:, 0])
+        tracks.stereo_fail = np.where(matched, 0, tracks.stereo_fail + 1)
+        tracks.disp = np.where(matched, tracks.uv[:, 0] - uv_right[:, 0], tracks.disp)
+        tracks.p_ref = np.full((len(tracks), 3), np.nan)
+        tracks.p_ref[matched] = self.camera.backproject(tracks.uv[matched], tracks.disp[matched])
+        self._T_prev_ref = np.eye(4)
+        return uv_right
+
+    def _record(self, ms: tuple[dict[str, float], dict[str, float]], n_tracks: int, n_stereo: int, n_new: int,
+                n_rejected: int, is_keyframe: bool, status: TrackingStatus) -> None:
+        for store, laps in zip((self._ms, self._ms_cpu), ms):
+            for k, v in laps.items():
+                store[k].append(v)
+        self._n_tracks.append(n_tracks)
+        self._n_stereo.append(n_stereo)
         self._n_new.append(n_new)
         self._n_rejected.append(n_rejected)
-        self._n_keyframes += int(decision.is_keyframe)
+        self._n_keyframes += int(is_keyframe)
         self._status_counts[status.value] += 1
-        return FrameObservations(
-            t_ns=int(frame.t_ns), track_ids=ids.copy(), uv_left=uv.astype(np.float64), uv_right=uv_right,
-            is_keyframe=decision.is_keyframe, status=status,
-            R_Cprev_Ccur=None if R_est is None else R_est.T.copy(),
-        )
 
     # ------------------------------------------------------------------ helpers
 
@@ -262,7 +309,7 @@ class StereoTracker:
                     keep[has3d] = inl
                     R_est = None
                     if self._T_prev_ref is not None:
-                        T_cur_prev = T_cur_ref @ np.linalg.inv(self._T_prev_ref)
+                        T_cur_prev = T_cur_ref @ rigid_inverse(self._T_prev_ref)
                         R_est = T_cur_prev[:3, :3]
                         if (~has3d).any():
                             keep[~has3d] = check_with_pose(uv_prev[~has3d], uv_cur[~has3d], self._K, R_est,
@@ -274,10 +321,8 @@ class StereoTracker:
 
     # ------------------------------------------------------------------ statistics
     def stats(self) -> dict:
-        """JSON-serialisable statistics: counts per frame and milliseconds per stage."""
+        """JSON-serialisable statistics: counts per frame and milliseconds per stage (wall and thread CPU)."""
         frames = len(self._n_tracks)
-
-
         return {
             "frames": frames,
             "keyframes": self._n_keyframes,
@@ -287,4 +332,41 @@ class StereoTracker:
             "rejected_per_frame": list(self._n_rejected),
             "status_counts": dict(self._status_counts),
             "ms_per_stage": {k: summarize(self._ms.get(k, [])) for k in STAGES},
+            "cpu_ms_per_stage": {k: summarize(self._ms_cpu.get(k, [])) for k in STAGES},
         }
+
+
+class _Laps:
+    """Milliseconds per stage of one frame, as consecutive laps of two clocks: wall (``perf_counter``)
+    and this thread's CPU time (``thread_time``; unlike wall time, not inflated by other processes).
+
+    :meth:`timed` runs a call inside the current lap but books its time to another stage.
+    """
+
+    def __init__(self) -> None:
+        self.t0 = self.t = (time.perf_counter(), time.thread_time())
+        self.ms: tuple[dict[str, float], dict[str, float]] = ({}, {})  # (wall, cpu)
+        self._booked = (0.0, 0.0)  # time inside the current lap already booked elsewhere [ms]
+
+    def _book(self, stage: str, since: tuple[float, float], minus: tuple[float, float] = (0.0, 0.0)
+              ) -> tuple[float, float]:
+        now = (time.perf_counter(), time.thread_time())
+        dt = ((now[0] - since[0]) * 1e3 - minus[0], (now[1] - since[1]) * 1e3 - minus[1])
+        for d, v in zip(self.ms, dt):
+            d[stage] = d.get(stage, 0.0) + v
+        return dt
+
+    def lap(self, stage: str) -> None:
+        self._book(stage, self.t, self._booked)
+        self.t, self._booked = (time.perf_counter(), time.thread_time()), (0.0, 0.0)
+
+    def timed(self, stage: str, call: Callable[[], T]) -> T:
+        tic = (time.perf_counter(), time.thread_time())
+        out = call()
+        dt = self._book(stage, tic)
+        self._booked = (self._booked[0] + dt[0], self._booked[1] + dt[1])
+        return out
+
+    def finish(self) -> tuple[dict[str, float], dict[str, float]]:
+        self._book("total", self.t0)
+        return self.ms

@@ -73,3 +73,23 @@ def make_tiny_euroc(src: Path, dst: Path, frames: int = TINY_FRAMES, imu_margin_
 def tiny_euroc(tmp_path: Path, v101_head: Path) -> Path:
     """A writable copy of the real head: 10 stereo frames and ~1 s of IMU (ROOT, containing mav0/)."""
     return make_tiny_euroc(v101_head, tmp_path / "tiny")
+
+
+@pytest.fixture(scope="session")
+def synth_short(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 4 s synthetic EuRoC folder (seed 11, 1 s standstill) shared by the tests that only need some run."""
+    from vio.cli import main
+
+    out = tmp_path_factory.mktemp("synth_short") / "seq"
+    assert main(["-q", "synth", str(out), "--seconds", "4", "--seed", "11", "--static-start", "1.0"]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def synth_short_run(synth_short: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The default run folder of :func:`synth_short` (read-only for the tests that share it)."""
+    from vio.cli import main
+
+    out = tmp_path_factory.mktemp("synth_short_run") / "run"
+    assert main(["-q", "run", str(synth_short), "--out", str(out)]) == 0
+    return out

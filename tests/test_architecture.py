@@ -1,28 +1,44 @@
 """Import boundaries between the folders (an ``ast`` walk over every module).
 
-The rules keep ground truth away from the estimator by construction (the
-backend cannot import ``vio.datasets``), keep evo out of the product, and keep
-the kernel free of OpenCV/GTSAM at import time.
+Each folder has an allow-list: the standard library, the third-party packages
+its job needs, and the ``vio`` modules below it. The rules keep ground truth
+away from the estimator by construction (the backend cannot import
+``vio.datasets``), keep evo out of the product, keep the kernel free of
+OpenCV/GTSAM at import time, and keep every optional extra (bags, viewer,
+cluster, dense) behind a lazy import. The README's architecture table must
+name every module, and no module may grow past the size limit unless the
+table says why.
 """
 
 from __future__ import annotations
 
 import ast
+import re
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+STDLIB = set(sys.stdlib_module_names) | {"__future__"}
 
-KERNEL = {"vio.types", "vio.errors", "vio.configtools", "vio.fsutil", "vio.warnings", "vio.trajectory", "vio.geometry", "vio.stats"}
+KERNEL = {"vio.types", "vio.errors", "vio.configtools", "vio.fsutil", "vio.warnings", "vio.trajectory", "vio.geometry",
+          "vio.stats", "vio.camera", "vio.health"}
 
-# package -> (folder, forbidden import prefixes)
-RULES: dict[str, tuple[str, tuple[str, ...]]] = {
-    "vio.datasets": ("datasets", ("vio.frontend", "vio.backend", "vio.eval", "vio.pipeline", "vio.cli", "gtsam")),
-    "vio.frontend": ("frontend", ("gtsam", "vio.datasets", "vio.backend", "vio.eval", "vio.pipeline", "vio.cli")),
-    "vio.backend": ("backend", ("cv2", "vio.datasets", "vio.frontend", "vio.eval", "vio.pipeline", "vio.cli")),
-    "vio.eval": ("eval", ("vio.frontend", "vio.backend", "vio.datasets", "vio.pipeline", "vio.cli", "gtsam", "cv2")),
+# Optional extras: never imported at module level anywhere in the product, so the core install works without them.
+OPTIONAL = ("rosbags", "mcap", "rerun", "ray", "open3d", "torch", "cupy", "skimage")
+
+# folder -> (its import name, allowed third-party top-level packages, allowed vio prefixes besides its own)
+RULES: dict[str, tuple[str, set[str], tuple[str, ...]]] = {
+    "datasets": ("vio.datasets", {"numpy", "scipy", "yaml", "cv2", "rosbags", "mcap"}, tuple(KERNEL)),
+    "frontend": ("vio.frontend", {"numpy", "scipy", "cv2"}, tuple(KERNEL)),
+    "backend": ("vio.backend", {"numpy", "scipy", "gtsam"}, tuple(KERNEL)),
+    "eval": ("vio.eval", {"numpy", "scipy", "matplotlib", "pycolmap", "yaml"}, tuple(KERNEL)),
 }
+
+# Modules allowed past MAX_LINES, each with its reason (the README's architecture table repeats it).
+MAX_LINES = 450
+LONG_MODULES: dict[str, str] = {}
 
 
 def _imports(path: Path, *, top_level_only: bool = False) -> list[tuple[int, str]]:
@@ -42,29 +58,77 @@ def _product_modules() -> list[Path]:
     return sorted(p for f in folders for p in (ROOT / f).rglob("*.py"))
 
 
+def _matches(name: str, prefixes) -> bool:
+    return any(name == f or name.startswith(f + ".") for f in prefixes)
+
+
+def _rel(path: Path) -> str:
+    return path.relative_to(ROOT).as_posix() if path.is_relative_to(ROOT) else str(path)
+
+
 def _violations(path: Path, forbidden: tuple[str, ...], top_level_only: bool = False) -> list[str]:
     return [
-        f"{path.relative_to(ROOT)}:{line}: imports {name}"
+        f"{_rel(path)}:{line}: imports {name}"
         for line, name in _imports(path, top_level_only=top_level_only)
-        if any(name == f or name.startswith(f + ".") for f in forbidden)
+        if _matches(name, forbidden)
     ]
 
 
-@pytest.mark.parametrize("package", sorted(RULES))
-def test_each_folder_imports_only_what_its_layer_allows(package: str) -> None:
-    folder, forbidden = RULES[package]
-    bad = [v for p in sorted((ROOT / folder).rglob("*.py")) for v in _violations(p, forbidden)]
+def _not_allowed(path: Path, own: str, third_party: set[str], vio_allowed: tuple[str, ...]) -> list[str]:
+    bad = []
+    for line, name in _imports(path):
+        top = name.split(".")[0]
+        if top in STDLIB or top in third_party:
+            continue
+        # ``vio`` itself holds only ``__version__``, so every layer may read it.
+        if top == "vio" and (name == "vio" or _matches(name, (own,)) or _matches(name, vio_allowed)):
+            continue
+        bad.append(f"{_rel(path)}:{line}: imports {name}")
+    return bad
+
+
+@pytest.mark.parametrize("folder", sorted(RULES))
+def test_each_folder_imports_only_what_its_allow_list_names(folder: str) -> None:
+    own, third_party, vio_allowed = RULES[folder]
+    bad = [v for p in sorted((ROOT / folder).rglob("*.py")) for v in _not_allowed(p, own, third_party, vio_allowed)]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_backend_never_sees_the_datasets_so_never_ground_truth() -> None:
+    bad = [v for p in sorted((ROOT / "backend").rglob("*.py")) for v in _violations(p, ("vio.datasets", "cv2"))]
     assert not bad, "\n".join(bad)
 
 
 def test_the_kernel_imports_no_sibling_and_no_heavy_library_at_import_time() -> None:
-    forbidden = ("cv2", "gtsam", "gtsam_unstable", "matplotlib", "pycolmap", "vio.datasets", "vio.frontend",
-                 "vio.backend", "vio.eval", "vio.pipeline", "vio.cli")
+    allowed = STDLIB | {"numpy", "scipy"}
     bad = []
     for name in sorted(KERNEL):
         path = ROOT / "vio" / f"{name.split('.')[1]}.py"
-        if path.exists():
-            bad += _violations(path, forbidden, top_level_only=True)
+        if not path.exists():
+            continue
+        for line, imported in _imports(path, top_level_only=True):
+            top = imported.split(".")[0]
+            if top in allowed or _matches(imported, tuple(KERNEL)):
+                continue
+            bad.append(f"{path.relative_to(ROOT)}:{line}: imports {imported}")
+    assert not bad, "\n".join(bad)
+
+
+def test_optional_extras_are_imported_lazily_everywhere() -> None:
+    bad = [v for p in _product_modules() for v in _violations(p, OPTIONAL, top_level_only=True)]
+    assert not bad, "\n".join(bad)
+
+
+def test_commands_import_no_other_command() -> None:
+    bad = []
+    for path in sorted((ROOT / "vio" / "commands").glob("*.py")):
+        bad += [f"{path.relative_to(ROOT)}:{line}: imports {name}" for line, name in _imports(path)
+                if _matches(name, ("vio.commands",)) and name != "vio.commands"]
+    for path in sorted(p for f in ("benchmarks", "vio", "frontend", "backend", "datasets", "eval")
+                       for p in (ROOT / f).rglob("*.py") if "commands" not in p.parts):
+        bad += _violations(path, ("vio.commands",))
+    # vio/cli.py discovers the command modules, which is its job.
+    bad = [b for b in bad if not b.startswith("vio/cli.py")]
     assert not bad, "\n".join(bad)
 
 
@@ -79,6 +143,41 @@ def test_the_rule_checker_sees_a_forbidden_import(tmp_path: Path) -> None:
     found = [name for _, name in _imports(bad_module)]
     assert "vio.datasets.euroc" in found and "gtsam" in found
     assert [name for _, name in _imports(bad_module, top_level_only=True)] == ["os", "vio.datasets.euroc"]
+    assert len(_not_allowed(bad_module, "vio.backend", {"gtsam"}, tuple(KERNEL))) == 1
+
+
+def _readme_architecture() -> str:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    start = text.index("## Architecture")
+    end = text.find("\n## ", start + 1)
+    return text[start:end if end > 0 else None]
+
+
+def test_the_readme_architecture_table_names_every_module() -> None:
+    section = _readme_architecture()
+    named = set(re.findall(r"`([A-Za-z0-9_/]+\.py)`", section))
+    named_basenames = {Path(n).name for n in named} | named
+    missing = []
+    for path in _product_modules():
+        rel = path.relative_to(ROOT).as_posix()
+        if path.name == "__init__.py" or path.name == "__main__.py":
+            continue
+        if rel not in named and path.name not in named_basenames:
+            missing.append(rel)
+    assert not missing, "modules missing from the README architecture table: " + ", ".join(missing)
+
+
+def test_no_module_is_longer_than_the_limit_unless_the_readme_says_why() -> None:
+    section = _readme_architecture()
+    long = []
+    for path in _product_modules():
+        rel = path.relative_to(ROOT).as_posix()
+        n = len(path.read_text(encoding="utf-8").splitlines())
+        if n > MAX_LINES and rel not in LONG_MODULES:
+            long.append(f"{rel}: {n} lines")
+    assert not long, "\n".join(long)
+    for rel in LONG_MODULES:
+        assert Path(rel).name in section, f"{rel} is allowed past {MAX_LINES} lines but the README does not say why"
 
 
 def test_no_package_folder_shadows_a_well_known_distribution() -> None:

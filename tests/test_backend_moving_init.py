@@ -28,7 +28,7 @@ NOISY = dict(pixel_sigma=0.5, imu_noise=True, bias_acc=(0.05, -0.03, 0.04), bias
 
 def _init_checks(sm: Smoother, online, sc):
     i0 = next(i for i, o in enumerate(online) if o is not None)
-    st = sm._init_state
+    st = sm.initial_state
     R_true = sc.T_W_B_true[i0][:3, :3]
     z_err = np.degrees(np.arccos(np.clip((R_true.T @ [0, 0, 1]) @ (st.R_W_B.T @ [0, 0, 1]), -1, 1)))
     v_err = np.linalg.norm(R_true.T @ sc.v_W_true[i0] - st.R_W_B.T @ st.v_W)
@@ -66,7 +66,7 @@ def test_auto_mode_prefers_the_standstill_when_there_is_one():
     sc = make_scenario(seconds=3.0)
     sm = Smoother(sc.camera, EUROC_NOISE, BackendConfig(init_mode=InitMode.AUTO))
     sc.feed(sm)
-    assert sm.initialised and not sm._init_state.moving
+    assert sm.initialised and not sm.initial_state.moving
 
 
 def test_static_mode_never_takes_the_moving_start():

@@ -21,7 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from backend_scenario import EUROC_NOISE, euroc_camera, make_scenario, pose_errors  # noqa: E402
 
 from vio.backend.config import BackendConfig, ImuConfig, VisualConfig, ZuptConfig  # noqa: E402
-from vio.backend.smoother import FrameEstimate, L, Smoother  # noqa: E402
+from vio.backend.landmarks import L, LandmarkTable  # noqa: E402
+from vio.backend.smoother import FrameEstimate, Smoother  # noqa: E402
 from vio.configtools import from_mapping  # noqa: E402
 from vio.errors import ConfigError, EstimatorError  # noqa: E402
 from vio.types import FrameObservations  # noqa: E402
@@ -124,27 +125,32 @@ def test_a_wrong_gravity_sign_makes_the_error_large(noisy):
     assert dp.max() > 1.0, dp.max()
 
 
-class _DegenerateSmoother(Smoother):
+class _DegenerateTable(LandmarkTable):
     """Adds, at chosen keyframes, a landmark seen once from behind the camera (an indeterminant system)."""
 
     bad_keyframes: set[int] = set()
 
-    def _visual_factors(self, k, obs, T_W_B_pred, graph, values, stamps):
-        added = super()._visual_factors(k, obs, T_W_B_pred, graph, values, stamps)
+    def add_keyframe(self, k, obs, T_W_B_pred, kf_pose, graph, values, stamps):
+        added = super().add_keyframe(k, obs, T_W_B_pred, kf_pose, graph, values, stamps)
         if k in self.bad_keyframes:
             key = L(10**6 + k)
             graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(300.0, 290.0, 200.0),
                                                   gtsam.noiseModel.Isotropic.Sigma(3, 1.0), X(k), key,
-                                                  self._K, self._body_P_cam))
+                                                  self.K, self.body_P_cam))
             T_W_C = T_W_B_pred @ np.asarray(self.camera.T_B_Rl)
             values.insert(key, T_W_C[:3, 3] - 5.0 * T_W_C[:3, 2])  # 5 m behind the camera
             stamps[key] = stamps[X(k)]
         return added
 
 
+def _degenerate_smoother(sc, cfg: BackendConfig, bad_keyframes: set[int]) -> Smoother:
+    table = _DegenerateTable(sc.camera, cfg.visual, cfg.lag_s)
+    table.bad_keyframes = bad_keyframes
+    return Smoother(sc.camera, EUROC_NOISE, cfg, landmark_table=table)
+
+
 def test_a_solver_failure_is_recovered_counted_and_names_the_offending_key(noisy, caplog):
-    sm = _DegenerateSmoother(noisy.camera, EUROC_NOISE, BackendConfig())
-    sm.bad_keyframes = {10, 20}
+    sm = _degenerate_smoother(noisy, BackendConfig(), {10, 20})
     with caplog.at_level("WARNING", logger="vio"):
         online = noisy.feed(sm)
     st = sm.stats()
@@ -157,8 +163,7 @@ def test_a_solver_failure_is_recovered_counted_and_names_the_offending_key(noisy
 
 
 def test_consecutive_solver_failures_raise_estimator_error(noisy):
-    sm = _DegenerateSmoother(noisy.camera, EUROC_NOISE, BackendConfig(max_consecutive_failures=3))
-    sm.bad_keyframes = set(range(5, 100))
+    sm = _degenerate_smoother(noisy, BackendConfig(max_consecutive_failures=3), set(range(5, 100)))
     with pytest.raises(EstimatorError, match="3 consecutive solver failures"):
         noisy.feed(sm)
     assert sm.stats()["resets"] == 3
@@ -212,7 +217,7 @@ def test_the_window_stays_bounded_on_a_long_run():
     sm = Smoother(sc.camera, EUROC_NOISE, BackendConfig(lag_s=1.5))
     sc.feed(sm)
     st = sm.stats()
-    w = np.array(sm._window_sizes)
+    w = np.array(sm.window_history())
     q = len(w) // 4
     assert st["keyframes"] > 180
     assert w[-q:].max() <= 1.2 * w[q:2 * q].max()
@@ -220,7 +225,7 @@ def test_the_window_stays_bounded_on_a_long_run():
     assert st["landmarks_total"] > 3 * st["landmarks_in_window"]
     assert sm.window_size() == w[-1]
     # frames behind the window keep a final pose, not their IMU samples (memory flat per frame)
-    assert sum(len(r.pieces) for r in sm._frames) < 100 < len(sm._frames)
+    assert sm.frames.held_imu_pieces() < 100 < len(sm.frames)
     assert st["resets"] == 0
     dp, _ = _errors(sm, sc)
     assert dp.max() < 0.05

@@ -13,7 +13,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from vio.backend.smoother import L
+from vio.backend.landmarks import L
 from vio.backend.window import FixedLagWindow
 
 

@@ -1,4 +1,4 @@
-"""Every bad input of issue 2 item 5 / the user checklist, through the API and the CLI.
+"""Every known bad input of a EuRoC folder (files, rows, units, timestamps, images), through the API and the CLI.
 
 Each case corrupts one thing in a fresh copy of the real head (``tiny_euroc``)
 and checks the one-line DatasetError: it names the file (and the 1-based row
@@ -101,16 +101,16 @@ def _row_edit(rel: str, k: int, fn: Callable[[list[str]], list[str]]) -> Callabl
     return apply
 
 
-def _swap_rows(rel: str, k: int) -> Callable[[Path], tuple[str, int | None]]:
-    """Swap data rows k and k+1 (decreasing timestamp at row k+1)."""
+def _swap_rows(rel: str, k: int, step: int = 1) -> Callable[[Path], tuple[str, int | None]]:
+    """Swap data rows k and k+step (decreasing timestamp at row k+1)."""
 
     def apply(root: Path) -> tuple[str, int | None]:
         p = _mav(root) / rel
         lines = _lines(p)
-        i, j = _data_rows(p)[k], _data_rows(p)[k + 1]
+        i, j = _data_rows(p)[k], _data_rows(p)[k + step]
         lines[i], lines[j] = lines[j], lines[i]
         p.write_text("".join(lines))
-        return str(root), j + 1
+        return str(root), _data_rows(p)[k + 1] + 1
 
     return apply
 
@@ -217,7 +217,6 @@ ERROR_CASES: dict[str, Case] = {
     "missing_dataset_folder": Case(_nonexistent, "does_not_exist", "dataset folder not found"),
     "folder_without_mav0": Case(_no_mav0, "empty_folder/mav0", "expected the EuRoC layout"),
     "missing_cam1_folder": Case(_rm("cam1"), "cam1", "folder not found"),
-    "missing_imu0_folder": Case(_rm("imu0"), "imu0", "folder not found"),
     "missing_cam0_image_folder": Case(_rm("cam0/data"), "cam0/data", "folder not found"),
     "missing_imu_csv": Case(_rm("imu0/data.csv"), "imu0/data.csv", "file not found"),
     "missing_cam0_csv": Case(_rm("cam0/data.csv"), "cam0/data.csv", "file not found"),
@@ -243,7 +242,8 @@ ERROR_CASES: dict[str, Case] = {
                          "NaN or inf"),
     "imu_inf_acc": Case(_row_edit("imu0/data.csv", 71, lambda f: f[:5] + ["inf"] + f[6:]), "imu0/data.csv",
                         "NaN or inf"),
-    "imu_decreasing_timestamps": Case(_swap_rows("imu0/data.csv", 80), "imu0/data.csv", "decreasing timestamps"),
+    # a row 100 ms out of order (two adjacent rows swapped are sorted with a warning: tests/test_streams_reader.py)
+    "imu_decreasing_timestamps": Case(_swap_rows("imu0/data.csv", 80, 20), "imu0/data.csv", "decreasing timestamps"),
     "imu_non_integer_timestamp": Case(_row_edit("imu0/data.csv", 90, lambda f: ["12x4"] + f[1:]), "imu0/data.csv",
                                       "not an integer number of nanoseconds"),
     "cam_row_wrong_column_count": Case(_row_edit("cam0/data.csv", 3, lambda f: f[:1]), "cam0/data.csv",

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from vio.cli import main
 from vio.errors import DatasetError, EvalError
-from vio.eval import colmap_ref as cr
+from vio.eval import colmapref as cr
 from vio.types import CameraModel, DistortionModel, Trajectory
 
 pycolmap = pytest.importorskip("pycolmap")
@@ -124,11 +124,11 @@ def test_compare_recovers_a_similarity_and_flags_a_scale_error_under_se3():
     T, s = _sim3(0.37, (5.0, -40.0, 90.0), (3.0, -1.0, 0.5))
     est = ref.transformed(T, s)
     assert np.abs(est.p_W_X - ref.p_W_X).max() > 1.0
-    row = cr.compare(ref, est, "est vs ref", with_scale=True)
+    row = cr.compare_to_reference(ref, est, "est vs ref", with_scale=True)
     assert row.pairs == 30
     assert row.ate_m["rmse"] < 1e-9 and row.ate_rot_deg["rmse"] < 1e-6
     assert row.scale == pytest.approx(1.0 / 0.37, rel=1e-9)
-    rigid = cr.compare(ref, est, "est vs ref", with_scale=False)
+    rigid = cr.compare_to_reference(ref, est, "est vs ref", with_scale=False)
     assert rigid.ate_m["rmse"] > 0.1
     table = cr.comparison_markdown([row, rigid])
     assert table.count("| est vs ref |") == 2 and "sim3" in table and "se3" in table
@@ -138,9 +138,49 @@ def test_compare_refuses_different_frames_and_too_few_matches():
     t = np.arange(5, dtype=np.int64) * 1_000_000_000
     a = Trajectory(t, np.zeros((5, 3)), np.tile(np.eye(3), (5, 1, 1)), "C0")
     with pytest.raises(Exception, match="frame"):
-        cr.compare(a, Trajectory(t, a.p_W_X, a.R_W_X, "B"), "x", True)
+        cr.compare_to_reference(a, Trajectory(t, a.p_W_X, a.R_W_X, "B"), "x", True)
     with pytest.raises(EvalError, match="only 0 poses matched"):
-        cr.compare(a, a.time_shifted(500_000_000), "x", True)
+        cr.compare_to_reference(a, a.time_shifted(500_000_000), "x", True)
+
+
+def _moving_body(n: int = 60, dt_ns: int = 50_000_000, seed: int = 5) -> Trajectory:
+    rng = np.random.default_rng(seed)
+    t = 1_000_000_000 + np.arange(n, dtype=np.int64) * dt_ns
+    p = np.cumsum(rng.normal(0.0, 0.05, (n, 3)), axis=0)
+    R = Rotation.from_rotvec(np.cumsum(rng.normal(0.0, 0.02, (n, 3)), axis=0)).as_matrix()
+    return Trajectory(t, p, R, "B")
+
+
+def test_check_reference_makes_every_row_and_a_monocular_model_matches_after_sim3():
+    gt = _moving_body()
+    T, s = _sim3(0.3, (0.0, 10.0, 70.0), (2.0, 0.0, -1.0))
+    cam = gt.with_frame(T_B_C0, "C0").subset(slice(0, None, 3)).transformed(T, s)  # every 3rd frame, COLMAP world
+    drift = np.linspace(0.0, 1.0, len(gt))[:, None] * np.array([0.3, 0.0, 0.0])
+    vio = Trajectory(gt.t_ns, gt.p_W_X + drift, gt.R_W_X, "B")
+    checks = cr.check_reference(cam, metric=False, T_B_C0=T_B_C0, gt=gt, vio=vio)
+    assert not checks.skipped
+    rows = {(r.label, r.alignment): r for r in checks.rows}
+    assert set(rows) == {("COLMAP vs VIO (VIO = reference)", "sim3"), ("COLMAP vs GT", "sim3"),
+                         ("VIO vs GT", "sim3"), ("VIO vs GT", "se3")}
+    exact = rows["COLMAP vs GT", "sim3"]
+    assert exact.pairs == len(cam) and exact.ate_m["rmse"] < 1e-9
+    assert exact.scale == pytest.approx(1.0 / 0.3, rel=1e-9)
+    assert rows["VIO vs GT", "se3"].ate_m["rmse"] > 0.05  # the drift shows against the ground truth
+    assert rows["VIO vs GT", "se3"].pairs == len(cam)  # on the registered stamps only
+    assert checks.gt_motion_span_m == pytest.approx(cr.motion_span_m(gt.subset(slice(0, None, 3))
+                                                                     .with_frame(T_B_C0, "C0")), rel=1e-12)
+
+
+def test_check_reference_skips_a_static_reference_with_the_reason_and_keeps_the_rest():
+    gt = _moving_body()
+    still = Trajectory(gt.t_ns, np.zeros((len(gt), 3)) + [1.0, 2.0, 3.0], gt.R_W_X, "B")
+    cam = still.with_frame(T_B_C0, "C0")
+    checks = cr.check_reference(cam, metric=True, T_B_C0=T_B_C0, gt=still, vio=None)
+    assert checks.rows == [] and len(checks.skipped) == 2  # COLMAP vs GT, se3 and sim3
+    assert all("static trajectory" in reason for reason in checks.skipped)
+    assert cr.association_tolerance_ns(gt) == 10_000_000  # half of 50 ms, capped at 10 ms
+    assert cr.association_tolerance_ns(_moving_body(dt_ns=4_000_000)) == 2_000_000  # 200 Hz ground truth: half a step
+    assert cr.association_tolerance_ns(_moving_body(dt_ns=1_000_000)) == 1_000_000  # at least 1 ms
 
 
 def test_select_every_keeps_every_nth_frame_inside_the_span():
@@ -187,6 +227,7 @@ def test_too_few_selected_images_is_an_eval_error(tmp_path, v101_head):
         cr.build_reference(images, {"cam0": EUROC_CAM0}, tmp_path / "work")
 
 
+@pytest.mark.slow  # pycolmap SfM on the real head images
 def test_the_real_static_head_fails_with_the_static_camera_reason_and_writes_nothing(tmp_path, v101_head, capsys):
     out = tmp_path / "ref"
     rc = main(["colmap-ref", str(v101_head), "--out", str(out), "--every", "5", "--matcher", "exhaustive",
@@ -202,13 +243,13 @@ def test_the_real_static_head_fails_with_the_static_camera_reason_and_writes_not
 def test_failure_reasons_name_the_cause():
     none = {"verified_pairs": 0, "median_inliers_per_pair": 0.0, "median_feature_motion_px": None,
             "max_feature_motion_px": None}
-    assert "no image pair could be matched" in cr._failure_reason(none)
+    assert "no image pair could be matched" in cr.failure_reason(none)
     static = {"verified_pairs": 28, "median_inliers_per_pair": 900.0, "median_feature_motion_px": 0.2,
               "max_feature_motion_px": 0.9}
-    assert "camera looks static (median feature motion 0.20 px" in cr._failure_reason(static)
+    assert "camera looks static (median feature motion 0.20 px" in cr.failure_reason(static)
     moving = {"verified_pairs": 3, "median_inliers_per_pair": 20.0, "median_feature_motion_px": 35.0,
               "max_feature_motion_px": 80.0}
-    assert "3 verified pairs (median 20 inliers, median feature motion 35.0 px)" in cr._failure_reason(moving)
+    assert "3 verified pairs (median 20 inliers, median feature motion 35.0 px)" in cr.failure_reason(moving)
 
 
 def test_a_pycolmap_lacking_a_needed_feature_or_too_old_is_refused_clearly(monkeypatch):
@@ -216,13 +257,14 @@ def test_a_pycolmap_lacking_a_needed_feature_or_too_old_is_refused_clearly(monke
 
     monkeypatch.delattr(pycolmap, "VisualIndex")
     with pytest.raises(VioError, match="lacks VisualIndex"):
-        cr._pycolmap()
+        cr.require_pycolmap()
     monkeypatch.undo()
     monkeypatch.setattr(pycolmap, "__version__", "0.6.1")
     with pytest.raises(VioError, match="0.6.1 is too old"):
-        cr._pycolmap()
+        cr.require_pycolmap()
 
 
+@pytest.mark.slow  # pycolmap SfM on the real head images
 def test_the_real_static_head_reconstructs_as_a_stereo_rig_and_stays_put(tmp_path, v101_head, shared_data):
     out = tmp_path / "ref"
     gt = shared_data / "reference_trajectories" / "V1_01_groundtruth_tum.txt"

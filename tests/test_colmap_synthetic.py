@@ -22,17 +22,18 @@ from scipy.spatial.transform import Rotation
 from vio.cli import main
 from vio.datasets.euroc import open_euroc
 from vio.datasets.trajectory_io import read_tum, write_tum
-from vio.eval import colmap_ref as cr
+from vio.eval import colmapref as cr
 from vio.trajectory import associate
 from vio.types import Trajectory
 
 pytest.importorskip("pycolmap")
+pytestmark = pytest.mark.slow  # every test here runs pycolmap SfM on a rendered sequence
 
 SEED = 0
 SECONDS = 7.0
 START_S = 1.0  # after the standstill and most of the ramp
 EVERY = 4  # -> 30 cam0 images
-MAX_ATE_M = 0.01  # COLMAP vs exact ground truth (the target)
+MAX_ATE_M = 0.01  # COLMAP vs exact ground truth: a reference must be this accurate to check a VIO
 CHECK_ATE_M = 0.02  # VIO vs COLMAP consistency bound
 FAST = ["--max-features", "1024", "--threads", "2", "--overlap", "6"]
 
@@ -103,8 +104,8 @@ def test_the_cli_writes_model_trajectories_report_and_comparison_table(mono: Pat
         assert (mono / name).is_file(), name
     assert not (mono / "database.db").exists() and not (mono / "images").exists()
     report = json.loads((mono / "colmap_report.json").read_text())
-    for key in ("images", "registered", "points", "mean_reprojection_error_px", "mean_track_length", "seconds"):
-        assert key in report, key
+    assert report["seconds"] > 0 and report["seconds"] >= sum(
+        v for k, v in report["seconds_by_stage"].items() if k != "total") - 1e-6
     assert report["images"] == 30 and report["selection"].startswith("keyframes of")
     assert report["registered"] >= 0.95 * report["images"]
     assert report["points"] > 1000
@@ -119,13 +120,13 @@ def test_the_cli_writes_model_trajectories_report_and_comparison_table(mono: Pat
 def test_colmap_matches_the_exact_ground_truth_within_a_centimetre_after_sim3(mono: Path, seq):
     cam = read_tum(mono / "colmap_trajectory_cam0.txt", frame="C0")
     gt_c0 = seq.ground_truth.with_frame(seq.rig.left.T_B_C, "C0")
-    row = cr.compare(gt_c0, cam, "COLMAP vs GT", with_scale=True)
+    row = cr.compare_to_reference(gt_c0, cam, "COLMAP vs GT", with_scale=True)
     assert row.pairs == len(cam) >= 29
     assert row.ate_m["rmse"] < MAX_ATE_M and row.ate_m["max"] < 2 * MAX_ATE_M
     assert row.ate_rot_deg["rmse"] < 0.5
     # the body-frame file: metric lever arm (scaled to GT), also within the bound
     body = read_tum(mono / "colmap_trajectory.txt")
-    row_b = cr.compare(seq.ground_truth, body, "COLMAP body vs GT", with_scale=True)
+    row_b = cr.compare_to_reference(seq.ground_truth, body, "COLMAP body vs GT", with_scale=True)
     assert row_b.ate_m["rmse"] < MAX_ATE_M
     assert row_b.scale == pytest.approx(1.0, abs=0.01)
 
@@ -134,11 +135,11 @@ def test_a_vio_like_trajectory_passes_the_check_and_a_drifted_one_fails(mono: Pa
     cam = read_tum(mono / "colmap_trajectory_cam0.txt", frame="C0")
     T_B_C0 = seq.rig.left.T_B_C
     vio = read_tum(run_dir / "trajectory.txt")
-    good = cr.compare(vio.with_frame(T_B_C0, "C0"), cam, "COLMAP vs VIO", with_scale=True)
+    good = cr.compare_to_reference(vio.with_frame(T_B_C0, "C0"), cam, "COLMAP vs VIO", with_scale=True)
     assert good.ate_m["rmse"] < CHECK_ATE_M
     bad_traj = _drifted(vio)
     assert np.abs(bad_traj.p_W_X - vio.p_W_X).max() > 0.2  # the corruption took
-    bad = cr.compare(bad_traj.with_frame(T_B_C0, "C0"), cam, "COLMAP vs drifted VIO", with_scale=True)
+    bad = cr.compare_to_reference(bad_traj.with_frame(T_B_C0, "C0"), cam, "COLMAP vs drifted VIO", with_scale=True)
     assert bad.ate_m["rmse"] > CHECK_ATE_M
     report = json.loads((mono / "colmap_report.json").read_text())
     rows = {r["label"]: r for r in report["comparisons"]}
@@ -171,15 +172,15 @@ def test_a_stereo_rig_reconstruction_is_metric_and_exposes_an_injected_scale_err
     assert ref.report["registered"] == len(images)
     T_B_C0 = seq.rig.left.T_B_C
     gt_c0 = seq.ground_truth.with_frame(T_B_C0, "C0")
-    se3 = cr.compare(gt_c0, ref.camera_trajectory, "COLMAP vs GT", with_scale=False)
+    se3 = cr.compare_to_reference(gt_c0, ref.camera_trajectory, "COLMAP vs GT", with_scale=False)
     assert se3.ate_m["rmse"] < MAX_ATE_M
-    assert cr.compare(gt_c0, ref.camera_trajectory, "x", with_scale=True).scale == pytest.approx(1.0, abs=0.01)
+    assert cr.compare_to_reference(gt_c0, ref.camera_trajectory, "x", with_scale=True).scale == pytest.approx(1.0, abs=0.01)
     # a VIO trajectory with a 3 % scale error: invisible to Sim(3), caught by SE(3) against the metric model
     vio = _vio_like(_frame_gt(seq))
     scaled = vio.transformed(np.eye(4), scale=1.03)
     assert np.abs(scaled.p_W_X - vio.p_W_X).max() > 0.03
-    ok = cr.compare(vio.with_frame(T_B_C0, "C0"), ref.camera_trajectory, "ok", with_scale=False)
-    bad = cr.compare(scaled.with_frame(T_B_C0, "C0"), ref.camera_trajectory, "bad", with_scale=False)
+    ok = cr.compare_to_reference(vio.with_frame(T_B_C0, "C0"), ref.camera_trajectory, "ok", with_scale=False)
+    bad = cr.compare_to_reference(scaled.with_frame(T_B_C0, "C0"), ref.camera_trajectory, "bad", with_scale=False)
     assert ok.ate_m["rmse"] < CHECK_ATE_M < bad.ate_m["rmse"]
 
 
@@ -195,12 +196,12 @@ def test_our_vio_trajectory_matches_pycolmap_and_fails_once_drift_is_injected(mo
     cam = read_tum(mono / "colmap_trajectory_cam0.txt", frame="C0")
     T_B_C0 = seq.rig.left.T_B_C
     vio = read_tum(real_run / "trajectory.txt")
-    row = cr.compare(vio.with_frame(T_B_C0, "C0"), cam, "COLMAP vs VIO", with_scale=True)
+    row = cr.compare_to_reference(vio.with_frame(T_B_C0, "C0"), cam, "COLMAP vs VIO", with_scale=True)
     assert row.pairs >= 20  # VIO initialises ~1.5 s after the standstill ends
     assert row.ate_m["rmse"] < CHECK_ATE_M
     drifted = _drifted(vio)
     assert np.abs(drifted.p_W_X - vio.p_W_X).max() > 0.2
-    bad = cr.compare(drifted.with_frame(T_B_C0, "C0"), cam, "COLMAP vs drifted VIO", with_scale=True)
+    bad = cr.compare_to_reference(drifted.with_frame(T_B_C0, "C0"), cam, "COLMAP vs drifted VIO", with_scale=True)
     assert bad.ate_m["rmse"] > CHECK_ATE_M
 
 
@@ -213,4 +214,4 @@ def test_the_global_mapper_also_recovers_the_ground_truth(seq, tmp_path: Path):
     )
     assert ref.report["mapper"] == "global" and ref.report["registered"] == len(images)
     gt_c0 = seq.ground_truth.with_frame(seq.rig.left.T_B_C, "C0")
-    assert cr.compare(gt_c0, ref.camera_trajectory, "global vs GT", with_scale=True).ate_m["rmse"] < MAX_ATE_M
+    assert cr.compare_to_reference(gt_c0, ref.camera_trajectory, "global vs GT", with_scale=True).ate_m["rmse"] < MAX_ATE_M

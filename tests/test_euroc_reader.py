@@ -193,11 +193,13 @@ def test_the_placeholder_check_only_applies_to_missing_paths(tmp_path: Path, tin
             open_euroc(text)
 
 
-def test_png_structure_check_accepts_real_images(v101_head: Path) -> None:
-    png = next((v101_head / "mav0" / "cam0" / "data").iterdir()).read_bytes()
-    assert euroc._png_problem(png) is None
-    assert euroc._png_size(png) == (752, 480)
-    assert "truncated" in euroc._png_problem(png[:-20])
+def test_png_structure_check_accepts_real_images_and_refuses_a_truncated_one(v101_head: Path, tmp_path: Path) -> None:
+    src = next((v101_head / "mav0" / "cam0" / "data").iterdir())
+    assert euroc.load_gray_image(src, (752, 480)).shape == (480, 752)
+    cut = tmp_path / src.name
+    cut.write_bytes(src.read_bytes()[:-20])  # IEND chunk cut off: libpng alone might still decode it
+    with pytest.raises(DatasetError, match=rf"{cut.name}: truncated PNG"):
+        euroc.load_gray_image(cut, (752, 480))
 
 
 def test_a_non_identity_imu_extrinsic_re_expresses_cameras_in_the_imu_frame(tiny_euroc: Path) -> None:

@@ -76,13 +76,17 @@ def test_posyaw_closed_form_is_the_least_squares_yaw():
     pg = pe @ Rotation.from_rotvec([0, 0, 0.7]).as_matrix().T + rng.standard_normal((50, 3)) * 0.3
     R, t = posyaw(pe, pg)
 
-    def cost(th):
-        Rz = Rotation.from_rotvec([0, 0, th]).as_matrix()
-        return np.sum((pe @ Rz.T + (pg.mean(0) - Rz @ pe.mean(0)) - pg) ** 2)
+    def cost(th: np.ndarray) -> np.ndarray:
+        """Least-squares cost of each yaw in ``th`` (K,) with its optimal translation."""
+        Rz = Rotation.from_rotvec(np.outer(np.atleast_1d(th), [0.0, 0.0, 1.0])).as_matrix()  # (K, 3, 3)
+        moved = np.einsum("kij,nj->kni", Rz, pe - pe.mean(0)) + pg.mean(0)
+        return np.sum((moved - pg) ** 2, axis=(1, 2))
 
     th = np.arctan2(R[1, 0], R[0, 0])
     grid = np.linspace(-np.pi, np.pi, 20001)
-    assert cost(th) <= min(cost(g) for g in grid) + 1e-9
+    costs = cost(grid)
+    assert costs.max() > costs.min() + 1.0  # the yaw matters
+    assert cost(th)[0] <= costs.min() + 1e-9
 
 
 @pytest.mark.parametrize(

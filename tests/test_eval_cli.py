@@ -38,7 +38,7 @@ def _one_line_error(capsys) -> str:
     return errors[0]
 
 
-def test_vio_eval_writes_the_report_in_the_issue_shape(tmp_path, refs, capsys):
+def test_vio_eval_writes_a_report_with_the_evo_numbers_and_every_documented_key(tmp_path, refs, capsys):
     out = tmp_path / "rep"
     rc = main(["eval", "--gt", str(refs / "V1_01_groundtruth_tum.txt"), "--est", str(refs / "V1_01_openvins_tum.txt"),
                "--align", "se3", "--delta", "1", "--delta-unit", "m", "--out", str(out)])
@@ -105,6 +105,17 @@ def test_vio_eval_of_a_run_folder_reads_its_dataset_and_writes_run_eval(tmp_path
     assert main(["eval", str(run), "--no-plots"]) == 0
     rep = json.loads((run / "eval" / "report.json").read_text())
     assert rep["pairs"] == 2760 and rep["loop_closures"] == 1
+
+
+def test_no_segments_leaves_ate_and_rpe_only_and_the_same_numbers(tmp_path, small):
+    gt, est = small
+    assert main(["eval", "--gt", str(gt), "--est", str(est), "--out", str(tmp_path / "all")]) == 0
+    assert main(["eval", "--gt", str(gt), "--est", str(est), "--no-segments", "--out", str(tmp_path / "bare")]) == 0
+    full, bare = (json.loads((tmp_path / d / "report.json").read_text()) for d in ("all", "bare"))
+    assert full["segments"] and bare["segments"] == []
+    assert bare["ate"] == full["ate"] and bare["rpe"] == full["rpe"]
+    plots = {p.stem for p in (tmp_path / "bare" / "plots").iterdir()}
+    assert "segments" not in plots and {"ate", "rpe", "trajectory"} <= plots
 
 
 def test_percent_segments_follow_the_ground_truth_path_length(tmp_path, small):

@@ -54,7 +54,13 @@ def _evo_read(path: Path, kind: str):
     return evo_fi.read_kitti_poses_file(str(path))
 
 
-@pytest.fixture(scope="module", params=sorted(PAIRS))
+# The long pairs (V1_01: 2.9k poses, KITTI 00: 4.5k) take evo's Python all-pairs loops many seconds;
+# the two short pairs exercise every code path in the fast set.
+LONG_PAIRS = {"V1_01_openvins", "kitti00_orb"}
+
+
+@pytest.fixture(scope="module", params=[pytest.param(n, marks=pytest.mark.slow) if n in LONG_PAIRS else n
+                                        for n in sorted(PAIRS)])
 def loaded(request, shared_data):
     name = request.param
     gt_name, gt_kind, est_name, est_kind = PAIRS[name]

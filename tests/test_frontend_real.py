@@ -71,7 +71,7 @@ def gyro(v101_head: Path, real) -> list[np.ndarray]:
 @pytest.fixture(scope="module")
 def run(real, gyro) -> tuple[StereoTracker, list[FrameObservations], list]:
     rig, frames = real
-    tracker = StereoTracker(rig, FrontendConfig())
+    tracker = StereoTracker(rig, FrontendConfig(stereo_on_keyframes_only=False))  # stereo on every frame
     obs, reasons = [], []
     for f, R in zip(frames, gyro):
         obs.append(tracker.track(f, R))
@@ -166,8 +166,8 @@ def test_stereo_depth_of_a_track_is_stable_over_time(run) -> None:
 
 def test_with_stereo_on_keyframes_only_non_keyframes_carry_no_right_pixels(real, gyro, run) -> None:
     rig, frames = real
-    assert not FrontendConfig().stereo_on_keyframes_only  # the default matches every frame
-    tracker = StereoTracker(rig, FrontendConfig(stereo_on_keyframes_only=True))
+    assert FrontendConfig().stereo_on_keyframes_only  # the default; the `run` fixture matches every frame
+    tracker = StereoTracker(rig, FrontendConfig())
     obs = [tracker.track(f, R) for f, R in zip(frames, gyro)]
     every = run[1]
     for o, e in zip(obs, every):

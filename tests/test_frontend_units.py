@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -14,7 +15,9 @@ from vio.errors import ConfigError, VioError
 from vio.frontend import (Detector, FrontendConfig, KeyframeReason, KeyframeSelector, OutlierRejection,
                           StereoTracker)
 from vio.frontend.features import _rank_within_group, cell_index, detect_features
+from vio.frontend.loop import LoopConfig
 from vio.frontend.rectify import Rectifier
+from vio.frontend.tracks import Tracks
 from vio.types import StereoFrame, StereoRig, TrackingStatus
 
 K = np.array([[436.0, 0.0, 364.0], [0.0, 436.0, 257.0], [0.0, 0.0, 1.0]])
@@ -45,9 +48,9 @@ def test_the_config_round_trips_through_a_mapping_with_enum_values() -> None:
 @pytest.mark.parametrize("bad", [{"klt_window_px": 20}, {"max_depth_m": 0.2}, {"kf_min_tracked_fraction": 1.5},
                                  {"max_features": 0}, {"min_tracks_lost": 100}])
 def test_out_of_range_values_are_refused_with_the_key_name(bad: dict) -> None:
-    assert FrontendConfig().validated() == FrontendConfig()
-    with pytest.raises(ConfigError, match=next(iter(bad))):
-        from_mapping(FrontendConfig, bad).validated()
+    from_mapping(FrontendConfig, {})  # the defaults pass
+    with pytest.raises(ConfigError, match=f"frontend.{next(iter(bad))}: must be"):
+        from_mapping(FrontendConfig, bad)
 
 
 def test_an_unknown_mode_is_a_config_error() -> None:
@@ -196,3 +199,61 @@ def test_tracking_is_deterministic(real_pair, mode: OutlierRejection) -> None:
         assert np.array_equal(a.track_ids, b.track_ids)
         assert np.array_equal(a.uv_left, b.uv_left)
         assert np.array_equal(a.uv_right, b.uv_right, equal_nan=True)
+
+
+# ----------------------------------------------------------------------------- track table, shared geometry
+
+
+def test_the_track_table_filters_and_grows_every_column_in_lock_step() -> None:
+    uv = np.array([[1, 2], [3, 4], [5, 6]], np.float64)
+    tracks = Tracks.empty().extend(np.array([7, 8, 9]), uv, uv + 0.5)
+    assert tracks.uv_raw.dtype == np.float32 and tracks.ids.dtype == np.int64
+    assert np.all(np.isnan(tracks.disp)) and np.all(np.isnan(tracks.p_ref)) and not tracks.age.any()
+    assert not tracks.flow.any()
+    tracks.disp = np.array([1.0, 2.0, 3.0])
+    kept = tracks.keep(np.array([True, False, True]))
+    assert kept.ids.tolist() == [7, 9] and kept.uv[:, 0].tolist() == [1, 5] and kept.disp.tolist() == [1, 3]
+    assert kept.uv_raw[:, 0].tolist() == [1.5, 5.5]
+    assert all(len(getattr(kept, name)) == 2 for name in ("age", "p_ref", "stereo_fail", "flow"))
+    assert len(kept.extend(np.array([10]), np.zeros((1, 2)), np.zeros((1, 2)))) == 3
+
+
+def test_the_stereo_disparity_range_comes_from_the_depth_range_through_the_rectified_camera(real_pair) -> None:
+    rig, _ = real_pair
+    cam = StereoTracker(rig).camera
+    d_min, d_max = cam.disparity_range(0.5, 10.0)
+    fb = cam.fx * cam.baseline_m
+    assert d_min == pytest.approx(fb / 10.0) and d_max == pytest.approx(fb / 0.5)
+    p = cam.backproject(np.array([[cam.cx, cam.cy]]), np.array([d_max]))
+    assert p[0, 2] == pytest.approx(0.5)
+
+
+def test_the_observations_carry_the_rectified_left_image(real_pair) -> None:
+    rig, frames = real_pair
+    tracker = StereoTracker(rig)
+    obs = tracker.track(frames[0])
+    expected = Rectifier(rig).remap(frames[0].left, 0)
+    assert obs.image_left is not None and np.array_equal(obs.image_left, expected)
+    assert not np.array_equal(expected, frames[0].left)  # rectification changed the image
+
+
+@pytest.mark.parametrize("bad", [{"ransac_max_iterations": 0}, {"ransac_confidence": 1.0}, {"max_depth_m": 0.0},
+                                 {"ratio_test": 1.5}, {"min_inliers": 3}])
+def test_loop_config_values_out_of_range_are_refused_with_the_key_name(bad: dict) -> None:
+    from_mapping(LoopConfig, {})  # the defaults pass
+    with pytest.raises(ConfigError, match=f"loop.{next(iter(bad))}: must be"):
+        from_mapping(LoopConfig, bad)
+    with pytest.raises(ConfigError, match="loop.ransac_max_iterations"):
+        dataclasses.replace(LoopConfig(), ransac_max_iterations=-1)
+
+
+def test_pixels_map_between_raw_and_rectified_images_as_the_remap_tables_do(real_pair) -> None:
+    rig, _ = real_pair
+    rect = Rectifier(rig)
+    uv = np.array([[10.0, 12.0], [700.0, 400.0], [376.0, 240.0], [5.0, 470.0]])
+    for side, (mx, my) in enumerate((rect.rectification.map_left, rect.rectification.map_right)):
+        table = np.stack([mx[uv[:, 1].astype(int), uv[:, 0].astype(int)], my[uv[:, 1].astype(int), uv[:, 0].astype(int)]], 1)
+        raw = rect.to_raw(uv, side)
+        assert np.abs(raw - uv).max() > 5  # the distortion moved them
+        assert np.allclose(raw, table, atol=1e-3)
+        assert np.allclose(rect.to_rect(raw, side), uv, atol=1e-3)

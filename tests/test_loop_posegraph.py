@@ -94,26 +94,46 @@ def test_corrections_are_interpolated_between_keyframes() -> None:
     assert out.p_W_X[20, 1] == pytest.approx(0.2)
 
 
-def test_the_online_output_moves_to_the_corrected_frame_only_by_the_correction(v101_head) -> None:
+def test_the_online_output_follows_the_latest_correction_of_the_pose_graph(v101_head) -> None:
+    """Loops fed through ``on_keyframe`` move the online output onto the pose graph's corrected poses."""
     from vio.datasets.euroc import open_euroc
+    from vio.frontend.loop import LoopConfig, LoopResult
     from vio.frontend.rectify import Rectifier
     from vio.loopclosure import LoopClosure
     from vio.types import KeyframeState
 
     truth = _truth()
     odom = _drifted(truth)
-    lc = LoopClosure(Rectifier(open_euroc(v101_head).rig).camera)
+    loops = {k + N // 2: _loop(truth, k, k + N // 2) for k in range(0, N // 2, 5)}
+    lc = LoopClosure(Rectifier(open_euroc(v101_head).rig).camera, LoopConfig(worker_thread=False))
+    # the detector's answer at each keyframe is scripted: the true loops above, nothing elsewhere
+    lc.detector.process = lambda kf, t_ns, left, obs: LoopResult(loop=loops.get(kf))
     kfs = [KeyframeState(k, k * 10**8, odom[k], np.zeros(3), np.zeros(3), np.zeros(3)) for k in range(N)]
-    T_last = odom[-1]
-    assert np.allclose(lc.to_map(T_last), T_last)  # no loop yet: map = odometry
-    lc.loops = [_loop(truth, k, k + N // 2) for k in range(0, N // 2, 5)]
-    lc._maybe_optimize(N - 1, lambda: kfs)
-    pg = optimize_pose_graph(odom, lc.loops)
-    # the latest keyframe is output at its corrected pose, and the following frames keep the
-    # same correction (continuous odometry increments in the map frame)
-    assert np.allclose(lc.to_map(T_last), pg.T_map_B[-1], atol=1e-6)
-    step = np.eye(4)
-    step[:3, 3] = [0.05, 0.0, 0.0]
-    rel_map = np.linalg.inv(lc.to_map(T_last)) @ lc.to_map(T_last @ step)
-    assert np.allclose(rel_map, step, atol=1e-9)
-    assert lc.jumps_m[-1] == pytest.approx(np.linalg.norm(pg.T_map_B[-1][:3, 3] - T_last[:3, 3]))
+    online = []
+    for k in range(N):
+        lc.on_keyframe(k, k * 10**8, np.zeros((1, 1), np.uint8), None, lambda k=k: kfs[:k + 1])
+        online.append(lc.to_map(odom[k]))
+    online = np.stack(online)
+    first_loop = min(loops)
+    # before the first loop the online output is the odometry
+    assert np.allclose(online[:first_loop], odom[:first_loop])
+    assert len(lc.loops) == len(loops)
+    # the correction T_map_odom changes exactly at the keyframes where the graph was optimised
+    T_map_odom = online @ np.linalg.inv(odom)
+    optimised = [k for k in range(1, N) if not np.allclose(T_map_odom[k], T_map_odom[k - 1], atol=1e-9)]
+    # (a loop keyframe: optimised when a new loop arrives; the first loop alone can be rejected by GNC)
+    assert len(optimised) >= 2 and set(optimised) <= set(loops) and len(lc.jumps_m) >= len(optimised)
+    # at the last optimisation the output is that keyframe's pose-graph pose (all loops so far) ...
+    K = optimised[-1]
+    pg = optimize_pose_graph(odom[:K + 1], [lp for q, lp in sorted(loops.items()) if q <= K])
+    assert np.allclose(online[K], pg.T_map_B[-1], atol=1e-4)
+    # ... and later frames follow it by their odometry increments
+    for k in range(K + 1, N):
+        assert np.allclose(online[k], pg.T_map_B[-1] @ np.linalg.inv(odom[K]) @ odom[k], atol=1e-4)
+    # the recorded jumps are the moves of the output at the optimised keyframes
+    moves = [np.linalg.norm(online[k][:3, 3] - T_map_odom[k - 1][:3, :3] @ odom[k][:3, 3] - T_map_odom[k - 1][:3, 3])
+             for k in optimised]
+    assert np.allclose(moves, [j for j in lc.jumps_m if j > 1e-9], atol=1e-9)
+    err_online = np.linalg.norm(online[-1][:3, 3] - truth[-1][:3, 3])
+    err_odom = np.linalg.norm(odom[-1][:3, 3] - truth[-1][:3, 3])
+    assert err_online < 0.5 * err_odom  # the corrected output is closer to the truth than the odometry

@@ -41,7 +41,7 @@ def _stereo(world, T_W_B: np.ndarray) -> tuple[np.ndarray, FrameObservations]:
                         scene.render(T_W_B @ rig.right.T_B_C, rig.right))
     tracker = StereoTracker(rig, FrontendConfig())
     obs = tracker.track(frame)
-    return tracker.last_left, obs
+    return obs.image_left, obs
 
 
 def _angle_deg(R: np.ndarray) -> float:

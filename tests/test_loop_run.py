@@ -1,35 +1,38 @@
-"""``vio run`` with loop closure: the flag, the odometry-only trajectory and the stats keys."""
+"""``run_dataset`` with loop closure on and off: the switch reaches the pipeline, the odometry file is written."""
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
-from vio.commands import run as run_cmd
+import yaml
+
+from vio.runner import run_dataset
 
 
-def _parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    run_cmd.add_parser(parser.add_subparsers())
-    return parser.parse_args(["run", "DATA", *argv])
+def _data_rows(path: Path) -> list[str]:
+    return [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
 
 
-def test_loop_closure_is_on_by_default_and_can_be_turned_off() -> None:
-    assert _parse([]).loop_closure is True
-    assert _parse(["--no-loop-closure"]).loop_closure is False
-    assert _parse(["--loop-closure"]).loop_closure is True
-
-
-def test_a_run_writes_the_odometry_trajectory_and_the_loop_statistics(tmp_path: Path, v101_head: Path) -> None:
-    out = run_cmd.run_dataset(v101_head, tmp_path / "run", show_progress=False)
+def test_with_loop_closure_every_keyframe_is_queried_and_without_a_loop_the_final_is_the_odometry(
+        tmp_path: Path, v101_head: Path) -> None:
+    out = run_dataset(v101_head, tmp_path / "run", show_progress=False)
     stats = json.loads((out / "stats.json").read_text())
-    for key in ("loop_closures", "loop_closures_accepted", "loop_candidates", "loop_rejected", "loop"):
-        assert key in stats
-    assert isinstance(stats["loop_closures"], list)
-    # 2 s of flight: nothing is old enough to be a loop candidate
-    assert stats["loop_closures_accepted"] == 0 == len(stats["loop_closures"])
+    assert stats["keyframes"] > 0
+    # the detector ran at every keyframe of the odometry
     assert stats["loop"]["keyframes"] == stats["keyframes"]
-    odom = (out / "trajectory_odom.txt").read_text().splitlines()
-    final = (out / "trajectory.txt").read_text().splitlines()
-    assert [ln for ln in odom if not ln.startswith("#")] == [ln for ln in final if not ln.startswith("#")]
+    # 2 s of a standing drone: no keyframe is old enough to be a candidate, so no loop was closed ...
+    assert stats["loop_closures_accepted"] == 0 == len(stats["loop_closures"])
+    # ... and the corrected trajectory is the odometry itself
+    assert _data_rows(out / "trajectory_odom.txt") == _data_rows(out / "trajectory.txt")
+
+
+def test_turning_loop_closure_off_overrides_the_configuration_and_skips_the_detector(
+        tmp_path: Path, v101_head: Path) -> None:
+    out = run_dataset(v101_head, tmp_path / "run", show_progress=False, loop_closure=False)
+    config = yaml.safe_load((out / "config.yaml").read_text())
+    assert config["loop"]["enabled"] is False
+    stats = json.loads((out / "stats.json").read_text())
+    assert "loop" not in stats  # no detector statistics: the loop closer was never built
+    assert stats["loop_closures_accepted"] == 0
+    assert (out / "trajectory_odom.txt").is_file()

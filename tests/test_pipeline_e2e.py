@@ -36,6 +36,7 @@ def run_dir(synth_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
     return out
 
 
+@pytest.mark.slow  # renders a sequence and runs the whole pipeline on it
 def test_a_run_writes_every_output_file(run_dir: Path) -> None:
     for name in ("trajectory.txt", "trajectory_online.txt", "keyframes.txt", "landmarks.ply", "stats.json",
                  "config.yaml", "run.log"):
@@ -48,6 +49,7 @@ def test_a_run_writes_every_output_file(run_dir: Path) -> None:
     assert Path(stats["dataset"]).is_dir()
 
 
+@pytest.mark.slow  # renders a sequence and runs the whole pipeline on it
 def test_the_synthetic_run_is_accurate_against_the_exact_ground_truth(run_dir: Path, synth_dataset: Path) -> None:
     gt = open_euroc(synth_dataset).ground_truth
     est = read_tum(run_dir / "trajectory.txt")
@@ -61,6 +63,7 @@ def test_the_synthetic_run_is_accurate_against_the_exact_ground_truth(run_dir: P
     assert wrong.ate_stats()["rmse"] > MAX_ATE_M
 
 
+@pytest.mark.slow  # renders a sequence and runs the whole pipeline on it
 def test_the_online_estimate_is_causal_and_close_to_the_final_one(run_dir: Path) -> None:
     final = read_tum(run_dir / "trajectory.txt")
     online = read_tum(run_dir / "trajectory_online.txt")
@@ -71,12 +74,14 @@ def test_the_online_estimate_is_causal_and_close_to_the_final_one(run_dir: Path)
     assert np.median(gap) < 0.02
 
 
+@pytest.mark.slow  # renders a sequence and runs the whole pipeline on it
 def test_vio_eval_of_the_run_folder_writes_the_report(run_dir: Path) -> None:
     assert main(["-q", "eval", str(run_dir), "--align", "se3", "--no-plots"]) == 0
     rep = json.loads((run_dir / "eval" / "report.json").read_text())
     assert rep["align"] == "se3" and rep["pairs"] > 100 and rep["ate"]["rmse"] < MAX_ATE_M
 
 
+@pytest.mark.slow  # renders a sequence and runs the whole pipeline on it
 def test_the_online_estimate_of_a_shorter_run_is_identical_up_to_its_end(synth_dataset: Path, run_dir: Path,
                                                                           tmp_path: Path) -> None:
     """Determinism and causality: the causal estimate at a frame depends only on the data up to it."""

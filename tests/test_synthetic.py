@@ -181,6 +181,7 @@ def test_noise_free_imu_preintegrates_to_the_true_motion(motion) -> None:
     assert np.abs(err_bad).max() > 1e-3
 
 
+@pytest.mark.slow  # renders the shared short sequence
 def test_noisy_imu_files_match_the_ground_truth_to_the_noise_level(short_seq) -> None:
     from vio.datasets.trajectory_io import read_euroc_states
 
@@ -208,6 +209,7 @@ def test_noisy_imu_files_match_the_ground_truth_to_the_noise_level(short_seq) ->
     assert float(err @ np.linalg.solve(cov, err)) > 100.0
 
 
+@pytest.mark.slow  # renders the shared short sequence
 def test_the_static_start_is_static_in_the_imu(short_seq) -> None:
     from vio.datasets.trajectory_io import read_euroc_states
 
@@ -281,6 +283,7 @@ def _marker_views(scene, rig, n=40):
     return poses
 
 
+@pytest.mark.slow  # renders dozens of full frames
 def test_painted_markers_appear_where_the_distorted_camera_projects_them(scene, rig) -> None:
     errors = []
     for T_W_B in _marker_views(scene, rig):
@@ -299,6 +302,7 @@ def test_painted_markers_appear_where_the_distorted_camera_projects_them(scene, 
     assert np.hypot(1.2, 0.9) > 1.0
 
 
+@pytest.mark.slow  # renders dozens of full frames
 def test_left_and_right_images_show_the_same_marker_at_the_predicted_places(scene, rig) -> None:
     both = 0
     for T_W_B in _marker_views(scene, rig, n=24):
@@ -327,6 +331,7 @@ def test_left_and_right_images_show_the_same_marker_at_the_predicted_places(scen
     assert both >= 15
 
 
+@pytest.mark.slow  # renders the shared short sequence
 def test_written_pngs_show_markers_at_their_ground_truth_projection(short_seq, rig) -> None:
     from vio.datasets.trajectory_io import read_euroc_csv
 
@@ -351,6 +356,7 @@ def test_written_pngs_show_markers_at_their_ground_truth_projection(short_seq, r
     assert max(errors) < 0.5, sorted(errors)[-3:]
 
 
+@pytest.mark.slow  # renders the shared short sequence
 def test_klt_tracks_on_the_written_frames_follow_the_ground_truth_motion(short_seq, rig) -> None:
     from vio.datasets.trajectory_io import read_euroc_csv
 
@@ -385,6 +391,7 @@ def test_klt_tracks_on_the_written_frames_follow_the_ground_truth_motion(short_s
     assert np.median(errors) < 0.15 and np.mean(errors < 0.5) > 0.9
 
 
+@pytest.mark.slow  # renders the shared short sequence
 def test_rendered_frames_are_rich_in_trackable_corners(short_seq) -> None:
     files = sorted((short_seq / "mav0/cam0/data").glob("*.png"))
     for f in files[::10]:
@@ -423,6 +430,7 @@ def test_sampled_scene_points_lie_on_the_visible_surfaces(scene, rig) -> None:
 # ----------------------------------------------------------------------------- files
 
 
+@pytest.mark.slow  # renders the shared short sequence
 def test_the_folder_is_a_euroc_dataset_readable_by_open_euroc(short_seq, rig) -> None:
     from vio.datasets.euroc import open_euroc
     from vio.datasets.trajectory_io import read_euroc_states
@@ -449,6 +457,7 @@ def test_the_folder_is_a_euroc_dataset_readable_by_open_euroc(short_seq, rig) ->
     assert np.ptp(bg, axis=0).max() > 0  # random walk
 
 
+@pytest.mark.slow  # renders the shared short sequence
 def test_generation_is_deterministic_for_a_seed_and_differs_between_seeds(tmp_path, short_seq) -> None:
     cfg = SynthConfig(seconds=0.1, seed=SHORT_SEED, static_start_s=0.5, ramp_s=0.5)
     a = generate(tmp_path / "a", cfg)
@@ -499,6 +508,7 @@ def test_progress_reports_every_stereo_frame(tmp_path) -> None:
     assert calls == [(i, 4) for i in range(1, 5)]
 
 
+@pytest.mark.slow  # renders dozens of full frames
 def test_semi_real_mode_renders_the_real_trajectory_and_copies_the_real_imu(tmp_path, shared_data) -> None:
     from vio.datasets.euroc import open_euroc
     from vio.datasets.trajectory_io import read_euroc_states, read_tum
@@ -559,6 +569,7 @@ def test_the_cli_writes_a_sequence(tmp_path, capsys) -> None:
     assert "wrote" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # renders dozens of full frames
 def test_motion_blur_smears_moving_frames_only(tmp_path) -> None:
     base = dict(seconds=0.15, seed=1, static_start_s=0.0, ramp_s=0.1, psf_sigma_px=0.0, read_noise_dn=0.0, shot_noise_dn=0.0)
     sharp = generate(tmp_path / "s", SynthConfig(**base))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import shutil
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vio.datasets.table import read_table
+from vio.datasets.table import ns_to_seconds_str, read_table
 from vio.datasets.trajectory_io import (
     EUROC_HEADER_8,
     EUROC_HEADER_17,
@@ -459,3 +460,80 @@ def test_reading_never_modifies_the_source_file(tmp_path: Path) -> None:
     before = src.read_bytes()
     read_trajectory(src)
     assert src.read_bytes() == before
+
+
+# ----------------------------------------------------------------------------- vectorised reading
+
+
+def _hard_decimals(rng: np.random.Generator, n: int) -> list[str]:
+    """Decimal strings float() must round carefully: near-midpoints, ties, 15-19 digits, exponents, zeros."""
+    from decimal import Decimal, getcontext
+
+    getcontext().prec = 60
+    out = []
+    x = rng.normal(0, 1, n) * 10.0 ** rng.integers(-12, 12, n)
+    for v in x.tolist():
+        mid = (Decimal(v) + Decimal(np.nextafter(v, np.inf))) / 2  # exactly between two doubles
+        digits = int(rng.integers(15, 20))
+        out.append(f"{mid:.{digits}e}")  # rounded: just above or below the midpoint
+        out.append(format(mid.normalize(), "f")[:22])
+        out.append(repr(v))
+    for m in (9007199254740993, 18014398509481986, 2**62 + 1):  # ties of the integer and the 2**54 grid
+        out += [str(m), f"{m}.0", f"-{m}.00", f"{m}e-1"]
+    out += ["0", "-0", "-0.0", "+.5", "5.", "1e5", "1E+05", "-2.5e-3", "0.000000000000000000000013458",
+            "1.5e-30", "123456789012345678901234567890", "7e300", "0.1", "0.30000000000000004"]
+    return out
+
+
+def test_the_vectorised_reader_gives_exactly_the_doubles_of_float(tmp_path: Path) -> None:
+    from vio.datasets.table import float_columns
+
+    tokens = _hard_decimals(np.random.default_rng(3), 3000)
+    tokens += ["1"] * (-len(tokens) % 6)
+    path = tmp_path / "hard.csv"
+    rows = [tokens[i:i + 6] for i in range(0, len(tokens), 6)]
+    path.write_text("# a, b, c, d, e, f\n" + "".join(",".join(r) + "\n" for r in rows))
+    table = read_table(path, 6)
+    assert table.scan is not None  # the fast path ran
+    got = float_columns(table, slice(0, 6))
+    want = np.array([[float(t) for t in r] for r in rows])
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))  # bit for bit, signed zeros included
+    assert table.rows[1] == rows[1] and list(table.line_numbers[:2]) == [2, 3]
+
+
+def test_the_vectorised_reader_and_the_row_reader_agree_on_stamps_and_lines(tmp_path: Path) -> None:
+    rng = np.random.default_rng(11)
+    t = np.sort(rng.integers(-(2**62), 2**62, 500, dtype=np.int64))
+    stamps = [ns_to_seconds_str(s) for s in t.tolist()]
+    body = "".join(f"{s} 1 2 3 0 0 0 1\n" for s in stamps)
+    fast = tmp_path / "fast.txt"
+    fast.write_text("# tum\n\n" + body.replace("\n", "\r\n", 10))
+    slow = tmp_path / "slow.txt"  # a comment between rows sends the whole file to the row reader
+    slow.write_text("# tum\n\n" + body.replace("\n", "\r\n", 10) + "# trailing note\n")
+    a, b = read_table(fast, 8), read_table(slow, 8)
+    assert a.scan is not None and b.scan is None
+    np.testing.assert_array_equal(a.line_numbers, b.line_numbers)
+    np.testing.assert_array_equal(read_tum(fast).t_ns, t)
+    np.testing.assert_array_equal(read_tum(slow).t_ns, t)
+    more = tmp_path / "more.txt"  # stamps with more than 9 decimals or exponents are rounded as before
+    more.write_text("1.0000000005 1 2 3 0 0 0 1\n1.0000000015 1 2 3 0 0 0 1\n1.5e1 1 2 3 0 0 0 1\n")
+    np.testing.assert_array_equal(read_tum(more).t_ns, [1_000_000_000, 1_000_000_002, 15_000_000_000])
+
+
+@pytest.mark.parametrize(
+    "row, fragment",
+    [
+        ("1.0 1 2 3 0 0 0 1e", "not a number: '1e'"),
+        ("1.0 1 2 3 0 0 . 1", "not a number: '.'"),
+        ("1.0 1 2 3 0 0 1.2.3 1", "not a number: '1.2.3'"),
+        ("1.0 1 2 3 0 0 5-3 1", "not a number: '5-3'"),
+        ("1.0 1 2 3 0 0 nan 1", "NaN or inf"),
+        ("1.0 1 2 3 0 0 1e999 1", "NaN or inf"),
+        ("1.0 1 2 3 0 0 0", "expected 8 columns, found 7"),
+    ],
+)
+def test_malformed_numbers_in_a_plain_file_name_their_line(tmp_path: Path, row: str, fragment: str) -> None:
+    path = tmp_path / "t.txt"
+    path.write_text("# t x y z qx qy qz qw\n0.5 1 2 3 0 0 0 1\n" + row + "\n2.0 1 2 3 0 0 0 1\n")
+    with pytest.raises(DatasetError, match=rf"^{path}:3: .*{re.escape(fragment)}"):
+        read_tum(path)

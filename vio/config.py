@@ -16,10 +16,12 @@ import yaml
 
 from vio.backend.config import BackendConfig
 from vio.backend.posegraph import PoseGraphConfig
-from vio.configtools import from_mapping, to_mapping
+from vio.configtools import from_mapping, require, to_mapping
 from vio.errors import ConfigError
 from vio.frontend.config import FrontendConfig
 from vio.frontend.loop import LoopConfig
+from vio.health import HealthLimits
+from vio.recovery import RecoveryConfig
 
 
 @dataclass(frozen=True)
@@ -31,16 +33,35 @@ class VioConfig:
         backend: GTSAM smoother parameters (calibration itself comes from the dataset).
         loop: loop-closure detection and verification (``vio.frontend.loop``).
         posegraph: global pose graph optimised when a loop is accepted (``vio.backend.posegraph``).
+        health: when a run counts as degraded or untrusted (``vio.health``).
+        recovery: long tracking losses and resets: relocalisation, separate segments (``vio.recovery``).
         seed: seed of every random stream (RANSAC is seeded through OpenCV's RNG).
-        threads: OpenCV worker threads (1: deterministic, one-core timings).
+        threads: CPU threads a run may use: 1 keeps everything in the main thread (one-core timings);
+            2 or more decode the next frames in a worker thread; 0: 2 where the machine has two cores or
+            more, else 1. OpenCV's own parallel loops stay at one thread, so the trajectory is the same
+            for every value.
+        timeline_every_s: data time between two samples of ``stats["timeline"]`` (RSS, time per
+            frame; ``vio.timeline``) [s]; 0: no timeline.
     """
 
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     posegraph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    health: HealthLimits = field(default_factory=HealthLimits)
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     seed: int = 0
-    threads: int = 1
+    threads: int = 0
+    timeline_every_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        require("", self, ("threads", "timeline_every_s"), lambda v: v >= 0, ">= 0")
+
+    def effective_threads(self) -> int:
+        """The thread count ``threads`` resolves to on this machine."""
+        import os
+
+        return self.threads or (2 if (os.cpu_count() or 1) >= 2 else 1)
 
 
 def load_config(path: str | Path | None) -> VioConfig:

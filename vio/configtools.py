@@ -101,3 +101,14 @@ def to_mapping(obj: Any) -> Any:
     if isinstance(obj, (list, tuple)):
         return [to_mapping(v) for v in obj]
     return obj
+
+
+def require(section: str, cfg: Any, names: tuple[str, ...], ok: Any, rule: str) -> None:
+    """The one validation style of every config dataclass (called from ``__post_init__``, so an invalid
+    configuration cannot be built): ``ConfigError("section.name: must be RULE, got VALUE")`` for the first
+    of ``names`` whose value fails ``ok(value)``."""
+    for name in names:
+        value = getattr(cfg, name)
+        if not ok(value):
+            key = f"{section}.{name}" if section else name
+            raise ConfigError(f"{key}: must be {rule}, got {value!r}")

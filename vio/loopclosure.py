@@ -12,6 +12,19 @@ OpenCV releases the GIL) runs in one worker thread while the odometry tracks the
 next frames; its result is collected, and the pose graph optimised, when keyframe
 k + 1 arrives (or at the end). Results are applied at that fixed point, so a run
 stays deterministic; the correction just takes effect one keyframe later.
+
+With a saved map (``prior_map``, :mod:`vio.mapstore`), every keyframe is also matched against
+the map's keyframes (same recognition, verification and consistency checks, no recent-keyframe
+gap). Until the first match is accepted the run stays in its provisional odometry frame; the
+first match gives ``T_map_odom`` (relocalisation), and from then on every accepted match is an
+anchor (a prior on the keyframe's pose in the map frame) of the pose graph
+(:mod:`vio.backend.mapgraph`), so the output is in the map's frame and its drift stays bounded
+where the map is re-observed. :meth:`LoopClosure.run_map` is what ``vio run`` saves to
+``RUN_DIR/map/``: this run's keyframes, or with ``update_map`` the saved map extended by them.
+
+After a long tracking loss or a smoother reset (:mod:`vio.recovery`, :meth:`LoopClosure.add_break`)
+the keyframes from before it are candidates of the next queries at once, the odometry edges across
+it are loose, and the first loop across it is optimised at once (relocalisation).
 """
 
 from __future__ import annotations
@@ -19,12 +32,17 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vio.backend.posegraph import PoseGraphConfig, PoseGraphResult, correct_trajectory, optimize_pose_graph
-from vio.frontend.loop import LoopConfig, LoopDetector, LoopResult
+from vio import mapstore
+from vio.backend.mapgraph import MapAnchor, optimize_in_map
+from vio.backend.posegraph import (PoseGraphConfig, PoseGraphResult, correct_trajectory, odometry_sigmas,
+                                   optimize_pose_graph)
+from vio.frontend.loop import KeyframeFeatures, LoopConfig, LoopDetector, LoopResult
+from vio.frontend.vocabulary import DEFAULT_PATH
 from vio.stats import summarize
 from vio.types import FrameObservations, KeyframeState, LoopConstraint, RectifiedStereoCamera, Trajectory
 
@@ -35,12 +53,38 @@ class LoopClosure:
     Args:
         camera: rectified stereo camera of the tracker.
         cfg: detector parameters; pg_cfg: pose-graph parameters; seed: RANSAC seed.
+        prior_map: a saved map to localise in (checked against ``camera`` and the vocabulary:
+            :class:`~vio.mapstore.MapError` naming ``map_path`` on a mismatch).
+        update_map: :meth:`run_map` returns the prior map extended by this run's keyframes.
+        start_t_ns: time of the run's first frame [ns] (relocalisation time in ``stats``).
     """
 
     def __init__(self, camera: RectifiedStereoCamera, cfg: LoopConfig | None = None,
-                 pg_cfg: PoseGraphConfig | None = None, seed: int = 0) -> None:
+                 pg_cfg: PoseGraphConfig | None = None, seed: int = 0, prior_map: mapstore.VioMap | None = None,
+                 map_path: str | Path = "map", update_map: bool = False, start_t_ns: int | None = None) -> None:
         self.detector = LoopDetector(camera, cfg, seed=seed)
-        self.pg_cfg = (pg_cfg or PoseGraphConfig()).validated()
+        self.camera = camera
+        voc = self.detector.cfg.vocabulary
+        self.vocabulary_sha256 = mapstore.file_sha256(Path(voc) if voc else DEFAULT_PATH)
+        self.prior_map = prior_map
+        self.map_path = str(map_path)
+        self.update_map = update_map
+        self.start_t_ns = start_t_ns
+        self.map_matches: list[LoopConstraint] = []  # match_kf: a keyframe of the prior map
+        self.anchors: list[MapAnchor] = []
+        self.relocalised: tuple[int, int] | None = None  # (keyframe, t_ns of the keyframe it was applied at)
+        self._map_inlier: np.ndarray | None = None
+        self._last_T_odom: np.ndarray | None = None
+        self._keyframes_odom: list[KeyframeState] = []
+        self._keyframes_map: list[KeyframeState] = []
+        if prior_map is not None:
+            prior_map.check_compatible(camera, self.vocabulary_sha256, Path(map_path) / mapstore.HEADER)
+            # sessions of a merged map may share timestamps: keep them 10^6 s apart for the
+            # temporal-consistency test (matches of consecutive queries close in map time)
+            t = prior_map.arrays["kf_t_ns"] + prior_map.arrays["kf_session"].astype(np.int64) * 10**15
+            self.detector.set_map([KeyframeFeatures(j, int(t[j]), *prior_map.features(j))
+                                   for j in range(prior_map.num_keyframes)])
+        self.pg_cfg = pg_cfg or PoseGraphConfig()
         self.T_map_odom = np.eye(4)
         self.loops: list[LoopConstraint] = []
         self.kf_t_ns: dict[int, int] = {}
@@ -54,6 +98,11 @@ class LoopClosure:
                           if self.detector.cfg.worker_thread else None)
         self._pending: tuple[int, Future] | None = None
         self.ms_wait: list[float] = []
+        self._in_map_frame = False
+        self.breaks: list[tuple[int, int]] = []  # (lost_from_t_ns, lost_to_t_ns) of each event
+        self._break_sigmas = np.zeros(6)
+        self._lift_before_ns: int | None = None
+        self._bridged = False  # an accepted loop crossed a break since the last optimisation
 
     def on_keyframe(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations,
                     keyframe_poses: Callable[[], list[KeyframeState]]) -> LoopConstraint | None:
@@ -65,10 +114,33 @@ class LoopClosure:
         """
         self.kf_t_ns[kf] = int(t_ns)
         if self._executor is None:
-            return self._apply(kf, self.detector.process(kf, t_ns, left, obs), keyframe_poses)
+            return self._apply(kf, self.detector.process(kf, t_ns, left, obs, self._lift_before_ns), keyframe_poses)
         loop = self.collect(keyframe_poses)
-        self._pending = (kf, self._executor.submit(self.detector.process, kf, t_ns, left, obs))
+        self._pending = (kf, self._executor.submit(self.detector.process, kf, t_ns, left, obs, self._lift_before_ns))
         return loop
+
+    def add_break(self, lost_from_t_ns: int, lost_to_t_ns: int, edge_sigmas: np.ndarray, lift_gap: bool) -> None:
+        """A long tracking loss or a reset over [lost_from_t_ns, lost_to_t_ns] [ns] (:mod:`vio.recovery`).
+
+        The pose-graph odometry edges across it get ``edge_sigmas`` (6,) (rot [rad], trans [m]); with
+        ``lift_gap`` every keyframe from before it is a loop candidate from the next query on.
+        """
+        self.breaks.append((int(lost_from_t_ns), int(lost_to_t_ns)))
+        self._break_sigmas = np.asarray(edge_sigmas, np.float64)
+        if lift_gap:
+            self._lift_before_ns = max(self._lift_before_ns or 0, int(lost_from_t_ns))
+
+    def _weak_edges(self, t_ns: np.ndarray) -> dict[int, np.ndarray]:
+        """Odometry edges k (keyframe times ``t_ns`` (N,) [ns]) that cross a break -> their sigmas."""
+        out: dict[int, np.ndarray] = {}
+        for lo, hi in self.breaks:
+            for k in np.flatnonzero((t_ns[:-1] < hi) & (t_ns[1:] > lo)):
+                out[int(k)] = self._break_sigmas
+        return out
+
+    def _crosses_break(self, lc: LoopConstraint) -> bool:
+        tm, tq = self.kf_t_ns.get(lc.match_kf), self.kf_t_ns.get(lc.query_kf)
+        return tm is not None and tq is not None and any(tm <= lo and tq >= hi for lo, hi in self.breaks)
 
     def collect(self, keyframe_poses: Callable[[], list[KeyframeState]] | None = None) -> LoopConstraint | None:
         """Wait for the worker's pending keyframe (if any) and apply its result."""
@@ -85,32 +157,76 @@ class LoopClosure:
                ) -> LoopConstraint | None:
         if res.loop is not None:
             self.loops.append(res.loop)
+            self._bridged = self._bridged or self._crosses_break(res.loop)
+        if res.map is not None and res.map.loop is not None:
+            lc = res.map.loop
+            self.map_matches.append(lc)
+            self.anchors.append(MapAnchor(lc.query_kf, self.prior_map.T_W_B[lc.match_kf] @ lc.T_match_query,
+                                          lc.covariance))
         if keyframe_poses is not None:
             self._maybe_optimize(kf, keyframe_poses)  # also for loops still waiting for an optimisation
         return res.loop
 
     def _maybe_optimize(self, kf: int, keyframe_poses: Callable[[], list[KeyframeState]]) -> None:
-        if len(self.loops) == self._loops_optimised:
+        n_constraints = len(self.loops) + len(self.anchors)
+        if n_constraints == self._loops_optimised:
             return
-        if self._last_opt_kf is not None and kf - self._last_opt_kf < self.pg_cfg.online_min_keyframes:
+        first_anchor = bool(self.anchors) and self.relocalised is None
+        if (not first_anchor and not self._bridged and self._last_opt_kf is not None
+                and kf - self._last_opt_kf < self.pg_cfg.online_min_keyframes):
             return
         self._last_opt_kf = kf
-        self._loops_optimised = len(self.loops)
+        self._loops_optimised = n_constraints
+        self._bridged = False
         tic = time.perf_counter()
-        kfs = keyframe_poses()
-        T_odom = np.stack([k.T_W_B for k in kfs])
-        initial = None
-        if self._last_T_map_B is not None:
-            n_old = len(self._last_T_map_B)
-            initial = np.concatenate([self._last_T_map_B, self.T_map_odom @ T_odom[n_old:]]) if n_old <= len(T_odom) \
-                else None
-        pg = optimize_pose_graph(T_odom, self.loops, self.pg_cfg, initial=initial)
-        T_map_odom_new = pg.T_map_B[-1] @ np.linalg.inv(T_odom[-1])
+        states = keyframe_poses()
+        T_odom = np.stack([k.T_W_B for k in states])
+        weak = self._weak_edges(np.array([k.t_ns for k in states], np.int64))
+        if first_anchor:
+            self.relocalised = (self.anchors[0].query_kf, max(self.kf_t_ns.values()))
+        initial = self._initial(T_odom)
+        if self.anchors:
+            T_map_B = optimize_in_map(T_odom, self._own_loops(len(T_odom)), self._anchors(len(T_odom)), initial,
+                                      self.pg_cfg).T_map_B
+        else:
+            T_map_B = optimize_pose_graph(T_odom, self.loops, self.pg_cfg, initial=initial, weak_edges=weak).T_map_B
+        T_map_odom_new = T_map_B[-1] @ np.linalg.inv(T_odom[-1])
         self.jumps_m.append(float(np.linalg.norm((T_map_odom_new @ T_odom[-1])[:3, 3]
                                                  - (self.T_map_odom @ T_odom[-1])[:3, 3])))
         self.T_map_odom = T_map_odom_new
-        self._last_T_map_B = pg.T_map_B
+        self._last_T_map_B, self._last_T_odom = T_map_B, T_odom
         self.ms_optimize.append((time.perf_counter() - tic) * 1e3)
+
+    def _own_loops(self, n: int) -> list[LoopConstraint]:
+        return [lc for lc in self.loops if lc.query_kf < n and lc.match_kf < n]
+
+    def _anchors(self, n: int) -> list[MapAnchor]:
+        return [a for a in self.anchors if a.query_kf < n]
+
+    def _initial(self, T_odom: np.ndarray) -> np.ndarray | None:
+        """(N, 4, 4) initial guess of a graph over keyframe poses ``T_odom`` (None: the odometry).
+
+        Without anchors: the last optimised poses, ``T_map_odom`` for newer keyframes. With anchors:
+        the last optimisation's per-keyframe corrections applied to ``T_odom`` (``T_map_odom`` for
+        newer keyframes), moved into the map frame by the first anchor if not there yet.
+        """
+        anchors = self._anchors(len(T_odom))
+        if not anchors:
+            if self._last_T_map_B is None:
+                return None
+            n_old = len(self._last_T_map_B)
+            return np.concatenate([self._last_T_map_B, self.T_map_odom @ T_odom[n_old:]]) if n_old <= len(T_odom) \
+                else None
+        n_old = 0 if self._last_T_map_B is None else min(len(self._last_T_map_B), len(T_odom))
+        C = np.repeat(self.T_map_odom[None], len(T_odom), axis=0)
+        if n_old:
+            C[:n_old] = self._last_T_map_B[:n_old] @ np.linalg.inv(self._last_T_odom[:n_old])
+        init = C @ T_odom
+        if not self._in_map_frame:  # provisional frame -> map frame, by the first anchor
+            q = anchors[0].query_kf
+            init = (anchors[0].T_map_B @ np.linalg.inv(init[q]))[None] @ init
+            self._in_map_frame = True
+        return init
 
     def to_map(self, T_odom_B: np.ndarray) -> np.ndarray:
         """(4, 4) odometry pose -> (4, 4) pose in the loop-corrected map frame."""
@@ -123,20 +239,77 @@ class LoopClosure:
         if self._executor is not None:
             self._executor.shutdown(wait=True)
             self._executor = None
+        self._keyframes_odom = self._keyframes_map = keyframes
         if not keyframes:
             return trajectory_odom, keyframes
         T_odom = np.stack([k.T_W_B for k in keyframes])
-        loops = [lc for lc in self.loops if lc.query_kf < len(keyframes) and lc.match_kf < len(keyframes)]
-        if not loops:
+        loops, anchors = self._own_loops(len(keyframes)), self._anchors(len(keyframes))
+        if not loops and not anchors:
             return trajectory_odom, keyframes
-        pg = optimize_pose_graph(T_odom, loops, self.pg_cfg)
-        self.final = pg
+        if anchors:
+            if self.relocalised is None:  # the first match arrived with the last keyframe
+                self.relocalised = (anchors[0].query_kf, int(keyframes[-1].t_ns))
+            res = optimize_in_map(T_odom, loops, anchors, self._initial(T_odom), self.pg_cfg)
+            self._map_inlier = res.anchor_inlier
+            self.final = PoseGraphResult(res.T_map_B, res.loop_inlier, res.loop_inlier.astype(float), res.ms)
+        else:
+            self.final = optimize_pose_graph(T_odom, loops, self.pg_cfg,
+                                             weak_edges=self._weak_edges(np.array([k.t_ns for k in keyframes])))
+        pg = self.final
         kf_t = np.array([k.t_ns for k in keyframes], np.int64)
         traj = correct_trajectory(trajectory_odom, kf_t, T_odom, pg.T_map_B)
         corrected = [KeyframeState(k.kf_index, k.t_ns, pg.T_map_B[i], (pg.T_map_B[i][:3, :3] @ k.T_W_B[:3, :3].T)
                                    @ k.v_W, k.bias_acc, k.bias_gyro, k.covariance)
                      for i, k in enumerate(keyframes)]
+        self._keyframes_map = corrected
         return traj, corrected
+
+    def final_loops(self) -> list[tuple[LoopConstraint, bool]]:
+        """(loop, kept by the final pose graph) for each loop of the final graph (after :meth:`finish`)."""
+        loops = self._own_loops(len(self._keyframes_odom))
+        inlier = None if self.final is None else self.final.loop_inlier
+        return [(lc, bool(inlier is None or i >= len(inlier) or inlier[i])) for i, lc in enumerate(loops)]
+
+    def landmarks_to_map(self, points_odom: np.ndarray) -> np.ndarray:
+        """(M, 3) odometry-frame points [m] in the output frame: moved by the last keyframe's final
+        correction once relocalised in a prior map (loops within a run leave them as they are)."""
+        if self.relocalised is None or self.final is None or not self._keyframes_odom:
+            return points_odom
+        C = self.final.T_map_B[-1] @ np.linalg.inv(self._keyframes_odom[-1].T_W_B)
+        return np.asarray(points_odom, np.float64).reshape(-1, 3) @ C[:3, :3].T + C[:3, 3]
+
+    def run_map(self) -> mapstore.VioMap:
+        """The map of this run (after :meth:`finish`): its keyframes with their features, poses in the
+        output frame (the prior map's frame once relocalised), odometry and loop edges; with
+        ``update_map`` and a relocalised run, the prior map extended by them (anchors become edges)."""
+        feats = {f.kf: f for f in self.detector.keyframe_features()}
+        pairs = [(ko, km) for ko, km in zip(self._keyframes_odom, self._keyframes_map) if ko.kf_index in feats]
+        pos = {ko.kf_index: i for i, (ko, _) in enumerate(pairs)}
+        edges: list[tuple[int, int, np.ndarray, np.ndarray, int, bool]] = []
+        for i in range(len(pairs) - 1):
+            Ta, Tb = pairs[i][0].T_W_B, pairs[i + 1][0].T_W_B
+            edges.append((i, i + 1, np.linalg.inv(Ta) @ Tb, np.diag(odometry_sigmas(Ta, Tb, self.pg_cfg) ** 2),
+                          mapstore.EDGE_ODOMETRY, True))
+        inlier = None if self.final is None else self.final.loop_inlier
+        for i, lc in enumerate(self._own_loops(len(self._keyframes_odom))):
+            if lc.match_kf in pos and lc.query_kf in pos:
+                edges.append((pos[lc.match_kf], pos[lc.query_kf], lc.T_match_query, _cov(lc.covariance),
+                              mapstore.EDGE_LOOP, bool(inlier is None or inlier[i])))
+        fs = [feats[ko.kf_index] for ko, _ in pairs]
+        arrays = mapstore.build_arrays(
+            np.array([ko.t_ns for ko, _ in pairs], np.int64), np.zeros(len(pairs), np.int16),
+            np.array([km.T_W_B for _, km in pairs]).reshape(-1, 4, 4),
+            [(f.uv, f.desc, f.p_Rl, f.words, f.weights) for f in fs], edges)
+        session = {"keyframes": len(pairs), "in_map_frame": self.relocalised is not None,
+                   "first_t_ns": int(pairs[0][0].t_ns) if pairs else None}
+        own = mapstore.VioMap(self.camera, self.vocabulary_sha256, arrays, (session,))
+        if not (self.update_map and self.prior_map is not None and self.relocalised is not None):
+            return own
+        matches = [lc for lc in self.map_matches if lc.query_kf < len(self._keyframes_odom)]  # as the anchors
+        inl = self._map_inlier if self._map_inlier is not None else np.ones(len(matches), bool)
+        cross = [(lc.match_kf, pos[lc.query_kf], lc.T_match_query, _cov(lc.covariance), bool(ok))
+                 for lc, ok in zip(matches, inl) if lc.query_kf in pos]
+        return mapstore.merge(self.prior_map, own, cross)
 
     def stats(self) -> dict:
         """``stats.json`` entries (see ``vio run``)."""
@@ -154,6 +327,7 @@ class LoopClosure:
             })
 
         return {
+            "map": self._map_stats(),
             "loop_closures": closures,
             "loop_closures_accepted": len(self.loops),
             "loop_candidates": d.candidates,
@@ -164,3 +338,30 @@ class LoopClosure:
                                  "posegraph_final_ms": None if self.final is None else self.final.ms,
                                  "online_jump_m": summarize(self.jumps_m)},
         }
+
+    def _map_stats(self) -> dict | None:
+        if self.prior_map is None:
+            return None
+        t0 = self.start_t_ns
+        reloc = None
+        if self.relocalised is not None:
+            kf, t_applied = self.relocalised
+            t_kf, t_first = self.kf_t_ns.get(kf), self.kf_t_ns.get(min(self.kf_t_ns))
+            reloc = {"keyframe": kf, "t_ns": t_kf,
+                     "after_start_s": None if t0 is None or t_kf is None else (t_kf - t0) * 1e-9,
+                     "after_first_keyframe_s": None if t_kf is None else (t_kf - t_first) * 1e-9,
+                     "applied_after_start_s": None if t0 is None else (t_applied - t0) * 1e-9}
+        used = sorted({lc.match_kf for lc in self.map_matches})
+        inl = None if self._map_inlier is None else int(np.sum(self._map_inlier))
+        return {"path": self.map_path, "map_keyframes": self.prior_map.num_keyframes,
+                "relocalised": self.relocalised is not None, "relocalisation": reloc,
+                "matches_accepted": len(self.map_matches), "matches_posegraph_inliers": inl,
+                "map_keyframes_used": len(used), "map_keyframes_used_ids": used,
+                "matches": [{"query_kf": lc.query_kf, "map_kf": lc.match_kf, "inliers": lc.num_inliers,
+                             "score": lc.score} for lc in self.map_matches],
+                "recognition": self.detector.stats()["map"], "update_map": self.update_map}
+
+
+def _cov(cov: np.ndarray | None) -> np.ndarray:
+    """A loop's (6, 6) covariance (the pose graph's default when it has none)."""
+    return np.diag([1e-4] * 3 + [1e-3] * 3) if cov is None else np.asarray(cov, np.float64)

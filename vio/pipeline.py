@@ -15,26 +15,32 @@ import resource
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Protocol
 
 import cv2
 import numpy as np
 
 from vio.backend.smoother import FrameEstimate, Smoother
+from vio.backend.timeoffset import ImuRetimer, TimeOffsetEstimator
 from vio.config import VioConfig
 from vio.errors import InitError
 from vio.frontend.tracker import StereoTracker
 from vio.geometry import integrate_gyro
+from vio.health import HealthLog
+from vio.prefetch import prefetch
 from vio.loopclosure import LoopClosure
-from vio.types import ImuBatch, ImuNoise, RunResult, StereoFrame, StereoRig, Trajectory
+from vio.recovery import Recovery
+from vio.timeline import Timeline
+from vio.types import FrameObservations, ImuBatch, ImuNoise, RunResult, StereoFrame, StereoRig, Trajectory
 
 
 class Sequence(Protocol):
     """What the pipeline needs of a dataset (``vio.datasets.euroc.EurocSequence`` is one)."""
 
     rig: StereoRig
-    imu_noise: ImuNoise
+    imu_noise: ImuNoise | None  # None: no IMU (the run is stereo-only)
     frame_t_ns: np.ndarray
 
     def frames_with_imu(self, start_s: float = 0.0, seconds: float | None = None) -> Iterator[tuple[StereoFrame, ImuBatch | None]]: ...
@@ -44,19 +50,27 @@ class Sequence(Protocol):
 
 @dataclass(frozen=True)
 class Progress:
-    """Reported after every frame: ``done`` of ``total`` frames, the online estimate (None while initialising)."""
+    """Reported after every frame: ``done`` of ``total`` frames, the online estimate (None while initialising),
+    the number of tracks, and the frame's observations (for a live viewer; pose in ``estimate``)."""
 
     done: int
     total: int
     estimate: FrameEstimate | None
     tracks: int
+    obs: FrameObservations | None = None
 
 
 class Pipeline:
-    """Stereo-inertial odometry over one sequence: ``Pipeline(config).run(sequence)``."""
+    """Stereo-inertial odometry over one sequence: ``Pipeline(config).run(sequence)``.
 
-    def __init__(self, config: VioConfig | None = None) -> None:
+    ``prior_map`` (a ``vio.mapstore.VioMap`` read from ``map_path``): localise in a saved map
+    (``vio.loopclosure``); ``update_map``: the result's ``saved_map`` extends it.
+    """
+
+    def __init__(self, config: VioConfig | None = None, prior_map: object | None = None,
+                 map_path: str | Path = "map", update_map: bool = False) -> None:
         self.config = config or VioConfig()
+        self.prior_map, self.map_path, self.update_map = prior_map, map_path, update_map
 
     def run(
         self,
@@ -67,19 +81,28 @@ class Pipeline:
     ) -> RunResult:
         """Estimate body poses T_W_B for the frames of ``seq`` in [start_s, start_s + seconds]."""
         cfg = self.config
-        cv2.setNumThreads(cfg.threads)
+        cv2.setNumThreads(1)  # OpenCV's parallel loops would make RANSAC draws depend on scheduling
         cv2.setRNGSeed(cfg.seed)
         tracker = StereoTracker(seq.rig, cfg.frontend)
         smoother = Smoother(tracker.camera, seq.imu_noise, cfg.backend)
-        loop = LoopClosure(tracker.camera, cfg.loop, cfg.posegraph, cfg.seed) if cfg.loop.enabled else None
+        toff = TimeOffsetEstimator(tracker.camera.T_B_Rl[:3, :3], cfg.backend.time_offset)
         frame_idx = seq.index_range(start_s, seconds)
+        loop = LoopClosure(tracker.camera, cfg.loop, cfg.posegraph, cfg.seed, self.prior_map, self.map_path,
+                           self.update_map, int(seq.frame_t_ns[frame_idx[0]]) if len(frame_idx) else None
+                           ) if cfg.loop.enabled else None
         clock = StageClock()
         online = _PoseList()
-        tracks: list[int] = []
-        frames = seq.frames_with_imu(start_s, seconds)
+        health = HealthLog()
+        recovery = Recovery(cfg.recovery, loop)              # long losses / resets -> relocalise or split
+        decoded = seq.frames_with_imu(start_s, seconds)
+        if cfg.effective_threads() >= 2:
+            decoded = prefetch(decoded, depth=4)             # decode ahead on the second core
+        frames = ImuRetimer(decoded, lambda: toff.offset_ns, toff.add_imu)  # IMU in camera time
+        timeline = Timeline(cfg.timeline_every_s)           # RSS and time per frame every few seconds
         for done in range(1, len(frame_idx) + 1):
             with clock("decode"):
                 frame, imu = next(frames)                    # StereoFrame, IMU since the last frame
+                imu = imu if smoother.uses_imu else None     # stereo-only: no gyro prediction either
             with clock("frontend"):
                 R_pred = None if imu is None else integrate_gyro(imu, smoother.bias_gyro)
                 obs = tracker.track(frame, R_pred)           # FrameObservations (rectified pixels)
@@ -87,17 +110,33 @@ class Pipeline:
                 if imu is not None:
                     smoother.add_imu(imu)
                 estimate = smoother.add_frame(obs)           # FrameEstimate, None while initialising
+                toff.add_frame(obs)                          # visual vs gyro rotation -> camera-IMU offset
+                if toff.replay_due:                          # its first estimate: the backend redone with it
+                    smoother = toff.replay(smoother)
+            recovery.on_frame(obs.t_ns, obs.status, smoother.resets, estimate is not None)
             if estimate is not None and loop is not None and estimate.is_keyframe:
                 with clock("loop"):
-                    loop.on_keyframe(estimate.kf_index, estimate.t_ns, tracker.last_left, obs, smoother.keyframes)
+                    left = obs.image_left if obs.image_left is not None else tracker.rectify_left(frame.left)
+                    loop.on_keyframe(estimate.kf_index, estimate.t_ns, left, obs, smoother.keyframes)
             if estimate is not None:
                 online.append(estimate.t_ns, estimate.T_W_B if loop is None else loop.to_map(estimate.T_W_B))
-            tracks.append(len(obs))
+            health.add(frame.index, frame.t_ns, obs.status.value, len(obs), int(np.isfinite(obs.uv_right[:, 0]).sum()),
+                       obs.is_keyframe, _imu_status(imu, smoother), smoother.resets)
+            timeline.on_frame(obs.t_ns, done, smoother)
             if progress is not None:
-                progress(Progress(done, len(frame_idx), estimate, len(obs)))
+                progress(Progress(done, len(frame_idx), estimate, len(obs), obs))
         t_ns = seq.frame_t_ns[frame_idx]
         duration_s = float(t_ns[-1] - t_ns[0]) * 1e-9 if len(t_ns) > 1 else 0.0
-        return _finish(tracker, smoother, loop, online.trajectory(), clock, tracks, duration_s)
+        result = _finish(tracker, smoother, loop, recovery, online.trajectory(), clock, health, duration_s)
+        result.stats.update(toff.finish())                   # time_offset_s, time_offset_sigma_s
+        result.stats["timeline"] = timeline.samples()
+        return replace(result, pose_covariance=smoother.pose_covariances())
+
+
+def _imu_status(imu: ImuBatch | None, smoother: Smoother) -> str:
+    """The frame's IMU health word for ``frames.csv``: ok, gap (bridged by vision), none (stereo-only run)
+    or uninitialised (the backend's :attr:`Smoother.imu_status`)."""
+    return smoother.imu_status
 
 
 class StageClock:
@@ -136,8 +175,8 @@ class _PoseList:
         return Trajectory.from_matrices(np.asarray(self.t_ns, np.int64), np.stack(self.T))
 
 
-def _finish(tracker: StereoTracker, smoother: Smoother, loop: LoopClosure | None, online: Trajectory,
-            clock: StageClock, tracks: list[int], duration_s: float) -> RunResult:
+def _finish(tracker: StereoTracker, smoother: Smoother, loop: LoopClosure | None, recovery: Recovery,
+            online: Trajectory, clock: StageClock, health: HealthLog, duration_s: float) -> RunResult:
     """Final estimates (loop-corrected when loop closure ran) and the run statistics."""
     wall_s = clock.elapsed_s()
     backend_stats = smoother.stats()
@@ -145,13 +184,15 @@ def _finish(tracker: StereoTracker, smoother: Smoother, loop: LoopClosure | None
         reason = backend_stats.get("init_wait_reason") or "no reason recorded"
         raise InitError(f"the sequence ended before the estimator initialised ({reason})")
     trajectory_odom = smoother.trajectory()
-    keyframes = smoother.keyframes()
+    keyframes_odom = keyframes = smoother.keyframes()
     trajectory = trajectory_odom
     if loop is not None:
         trajectory, keyframes = loop.finish(keyframes, trajectory_odom)
+    recovery_stats = recovery.finish(keyframes_odom, keyframes, [] if loop is None else loop.final_loops())
     loop_stats = loop.stats() if loop is not None else {
         "loop_closures": [], "loop_closures_accepted": 0, "loop_candidates": 0, "loop_rejected": 0}
-    total = len(tracks)
+    health.mark_posed(trajectory.t_ns)
+    total = len(health)
     stats = {
         "frames": total,
         "frames_estimated": len(trajectory),
@@ -161,19 +202,22 @@ def _finish(tracker: StereoTracker, smoother: Smoother, loop: LoopClosure | None
         "real_time_factor": duration_s / wall_s if wall_s > 0 else None,
         "frames_per_s": total / wall_s if wall_s > 0 else None,
         "time_per_stage_ms": {k: {"total": v, "per_frame": v / max(total, 1)} for k, v in clock.ms.items()},
-        "tracked_features_per_frame": tracks,
+        "tracked_features_per_frame": health.tracks,
         "peak_rss_mb": peak_rss_mb(),
         "frontend": tracker.stats(),
         "backend": backend_stats,
+        "recovery": recovery_stats,
     } | loop_stats
     return RunResult(
         trajectory=trajectory,
         trajectory_online=online,
         keyframes=keyframes,
-        landmarks_W=smoother.landmarks(),
+        landmarks_W=smoother.landmarks() if loop is None else loop.landmarks_to_map(smoother.landmarks()),
         loops=[] if loop is None else list(loop.loops),
         stats=stats,
         trajectory_odom=trajectory_odom,
+        saved_map=None if loop is None else loop.run_map(),
+        health=health,
     )
 
 

@@ -61,6 +61,12 @@ class DistortionModel(enum.Enum):
     EQUIDISTANT = "equidistant"  # k1 k2 k3 k4 (OpenCV fisheye)
 
 
+# Rectified pinhole of a fisheye rig: 110 degrees across (TUM-VI: f = 179 px, 94 % of the lens's 191 px at the
+# centre, so the centre keeps its resolution; the border, 55 degrees off-axis, is stretched ~3x radially, the
+# corners ~5x; every rectified pixel sees through the lens, well inside its ~190-degree image circle).
+FISHEYE_RECTIFIED_HFOV_DEG = 110.0
+
+
 @dataclass(frozen=True)
 class CameraModel:
     """Pinhole camera with optional distortion.
@@ -149,9 +155,36 @@ class CameraModel:
         return xy.reshape(-1, 2)
 
     def unproject(self, uv: np.ndarray) -> np.ndarray:
-        """Map (N, 2) distorted pixels [px] to (N, 3) unit bearing vectors in the camera frame."""
+        """Map (N, 2) distorted pixels [px] to (N, 3) unit bearing vectors in the camera frame.
+
+        Equidistant: valid at any off-axis angle the lens polynomial reaches, 90 degrees and beyond
+        (a TUM-VI image corner is ~115 degrees off-axis; there the ray has z <= 0).
+        """
+        if self.distortion_model is DistortionModel.EQUIDISTANT:
+            return self._unproject_equidistant(uv)
         xy = self.undistort_points(uv)
         rays = np.hstack([xy, np.ones((len(xy), 1))])
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+    def _unproject_equidistant(self, uv: np.ndarray) -> np.ndarray:
+        """Kannala-Brandt inverse: the off-axis angle theta solving ``theta_d = theta (1 + k1 theta^2 + ...
+        + k4 theta^8)`` by Newton steps. ``cv2.fisheye.undistortPoints`` cannot give these rays: it returns
+        points on the z = 1 plane and clamps theta_d at pi/2, so rays at or past 90 degrees come out flipped."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        a = (uv[:, 0] - self.cx) / self.fx
+        b = (uv[:, 1] - self.cy) / self.fy
+        theta_d = np.hypot(a, b)
+        k1, k2, k3, k4 = self.distortion
+        theta = theta_d.copy()
+        for _ in range(30):
+            t2 = theta * theta
+            step = (theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - theta_d) / (
+                1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4))))
+            theta -= step
+            if len(step) == 0 or np.abs(step).max() < 1e-15:
+                break
+        s = np.sin(theta) / np.maximum(theta_d, 1e-300)
+        rays = np.stack([a * s, b * s, np.cos(theta)], axis=1)
         return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
 
@@ -209,6 +242,15 @@ class RectifiedStereoCamera:
         z = self.fx * self.baseline_m / disparity
         return np.stack([(uv[:, 0] - self.cx) * z / self.fx, (uv[:, 1] - self.cy) * z / self.fy, z], axis=1)
 
+    def disparity(self, depth_m: float) -> float:
+        """Disparity ``u_left - u_right`` [px] of a point at depth ``depth_m`` [m]: ``fx * baseline_m / z``."""
+        return self.fx * self.baseline_m / depth_m
+
+    def disparity_range(self, min_depth_m: float, max_depth_m: float) -> tuple[float, float]:
+        """(min, max) disparity [px] of the points between ``max_depth_m`` and ``min_depth_m`` [m] in front of
+        the rectified left camera."""
+        return self.disparity(max_depth_m), self.disparity(min_depth_m)
+
 
 @dataclass(frozen=True)
 class StereoRig:
@@ -234,7 +276,8 @@ class StereoRig:
     def rectify(self, alpha: float = 0.0) -> StereoRectification:
         """Compute rectification rotations, common intrinsics and remap tables.
 
-        ``alpha`` is OpenCV's free-scaling parameter (0: only valid pixels).
+        ``alpha`` is OpenCV's free-scaling parameter (0: only valid pixels) for radtan rigs; an equidistant
+        (fisheye) rig is rectified to the pinhole of :meth:`_fisheye_pinhole`.
         """
         import cv2
 
@@ -246,6 +289,7 @@ class StereoRig:
                 self.left.K, self.left.dist_coeffs, self.right.K, self.right.dist_coeffs,
                 size, R, t, flags=cv2.CALIB_ZERO_DISPARITY, balance=alpha,
             )
+            P1, P2 = self._fisheye_pinhole(R1, R2, float(-P2[0, 3] / P2[0, 0]))
             init = cv2.fisheye.initUndistortRectifyMap
         else:
             R1, R2, P1, P2, *_ = cv2.stereoRectify(
@@ -260,6 +304,25 @@ class StereoRig:
             R_left=R1, R_right=R2, K=P1[:3, :3].copy(), baseline_m=float(-P2[0, 3] / P2[0, 0]),
             map_left=(maps[0][0], maps[0][1]), map_right=(maps[1][0], maps[1][1]),
         )
+
+    def _fisheye_pinhole(self, R1: np.ndarray, R2: np.ndarray, baseline_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """(3, 4) rectified projections ``P1, P2`` of a fisheye pair: raw image size, centred principal point,
+        horizontal field of view ``FISHEYE_RECTIFIED_HFOV_DEG`` (less if a lens sees less across its image).
+
+        OpenCV's balance / fov_scale fit the focal length to the undistorted image border, which for a lens that
+        sees ~80 degrees off-axis there collapses it (62 px for TUM-VI's 191 px lens: the image centre would lose
+        two thirds of its resolution) and shifts the principal point off-centre; only the rotations are kept.
+        """
+        w, h = self.left.width, self.left.height
+        half = np.radians(0.5 * FISHEYE_RECTIFIED_HFOV_DEG)
+        for cam, Ri in ((self.left, R1), (self.right, R2)):
+            rays = cam.unproject(np.array([[0.0, cam.cy], [w - 1.0, cam.cy]])) @ np.asarray(Ri).T
+            half = min(half, float(np.arctan2(np.abs(rays[:, 0]), rays[:, 2]).min()))
+        f = 0.5 * w / np.tan(half)
+        P1 = np.array([[f, 0.0, 0.5 * (w - 1), 0.0], [0.0, f, 0.5 * (h - 1), 0.0], [0.0, 0.0, 1.0, 0.0]])
+        P2 = P1.copy()
+        P2[0, 3] = -f * baseline_m
+        return P1, P2
 
     def rectified_camera(self, rect: StereoRectification) -> RectifiedStereoCamera:
         """The ideal stereo camera of a rectification of this rig (what the backend needs)."""
@@ -408,6 +471,8 @@ class FrameObservations:
         is_keyframe: whether the backend should create a state for this frame.
         status: tracking health.
         R_Cprev_Ccur: optional (3, 3) frontend rotation estimate, rectified left camera.
+        image_left: optional (H, W) uint8 rectified left image these pixels refer to (loop
+            closure describes it at keyframes); never modified after it is handed out.
     """
 
     t_ns: int
@@ -417,6 +482,7 @@ class FrameObservations:
     is_keyframe: bool = False
     status: TrackingStatus = TrackingStatus.OK
     R_Cprev_Ccur: np.ndarray | None = None
+    image_left: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         ids = np.ascontiguousarray(self.track_ids, dtype=np.int64).reshape(-1)
@@ -441,7 +507,8 @@ class KeyframeState:
         v_W: (3,) body velocity in the world frame [m/s].
         bias_acc: (3,) accelerometer bias [m/s^2].
         bias_gyro: (3,) gyroscope bias [rad/s].
-        covariance: optional (15, 15) marginal covariance (GTSAM tangent order).
+        covariance: optional (6, 6) marginal pose covariance (GTSAM ``Pose3`` tangent order: rotation,
+            translation, both body-frame perturbations).
     """
 
     kf_index: int
@@ -590,6 +657,10 @@ class RunResult:
         loops: accepted loop closures.
         stats: JSON-serialisable statistics.
         trajectory_odom: odometry-only final poses (before loop closure; None: same as ``trajectory``).
+        saved_map: this run's map to save (a ``vio.mapstore.VioMap``; None without loop closure).
+        health: the per-frame health record (a ``vio.health.HealthLog``; None when not recorded).
+        pose_covariance: ((N,) t_ns, (N, 6, 6)) covariances of the odometry poses, ROS order
+            ``[dp_W, dtheta_W]`` (world-frame perturbations), or None (``trajectory_cov.txt``).
     """
 
     trajectory: Trajectory
@@ -599,3 +670,6 @@ class RunResult:
     loops: list[LoopConstraint] = field(default_factory=list)
     stats: dict[str, Any] = field(default_factory=dict)
     trajectory_odom: Trajectory | None = None
+    saved_map: Any = None
+    health: Any = None
+    pose_covariance: Any = None

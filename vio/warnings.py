@@ -11,6 +11,7 @@ import logging
 logger = logging.getLogger("vio")
 
 
-def warn(message: str) -> None:
-    """Emit one user-facing warning line."""
-    logger.warning(message)
+def warn(message: str, t_ns: int | None = None) -> None:
+    """Emit one user-facing warning line; ``t_ns``: the data time it refers to [ns], when there is one
+    (the run's health record keeps it)."""
+    logger.warning(message, extra={"t_ns": None if t_ns is None else int(t_ns)})

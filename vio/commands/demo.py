@@ -1,13 +1,12 @@
 """``vio demo``: synth -> run -> eval on the embedded default sequence, then print the ATE.
 
-The generated sequence is cached (``$XDG_CACHE_HOME/vio`` or ``~/.cache/vio``),
-so a second demo skips the rendering.
+The generated sequence is cached by :func:`vio.sequences.synth_cached`
+(``$XDG_CACHE_HOME/vio`` or ``~/.cache/vio``), so a second demo skips the rendering.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 
@@ -21,44 +20,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def cache_dir() -> Path:
-    """Where generated sequences are cached."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "vio"
-
-
-def synth_cached(seconds: float, seed: int, refresh: bool = False, loop: bool = False,
-                 trajectory_tum: Path | None = None, imu_csv: Path | None = None, quiet: bool = False) -> Path:
-    """Path of a generated sequence, rendering it only if it is not cached yet."""
-    from vio.datasets.synthetic import GENERATOR_VERSION, SynthConfig, generate
-    from vio.progress import progress_bar
-
-    kind = "semireal" if trajectory_tum is not None else ("loop" if loop else "synth")
-    folder = cache_dir() / f"{kind}-{seconds:g}s-seed{seed}-gen{GENERATOR_VERSION}"
-    if (folder / "mav0" / "cam0" / "data.csv").is_file() and not refresh:
-        print(f"using cached sequence {folder}")
-        return folder
-    cfg = SynthConfig(seconds=seconds, seed=seed, loop=loop,
-                      trajectory_tum=None if trajectory_tum is None else str(trajectory_tum),
-                      imu_csv=None if imu_csv is None else str(imu_csv))
-    with progress_bar(f"vio synth {folder.name}", quiet=quiet) as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.n = done
-            bar.refresh()
-
-        generate(folder, cfg, progress=progress)
-    print(f"generated {folder}")
-    return folder
-
-
 def run(args: argparse.Namespace) -> int:
-    from vio.commands.run import run_dataset
     from vio.datasets.euroc import open_euroc
     from vio.datasets.info import format_info, summarize
     from vio.eval.config import Alignment, EvalConfig
     from vio.eval.evaluate import evaluate
     from vio.eval.report import write_report
+    from vio.runner import run_dataset
+    from vio.sequences import synth_cached
 
     dataset = synth_cached(args.seconds, args.seed, refresh=args.no_cache)
     seq = open_euroc(dataset)

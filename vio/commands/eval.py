@@ -29,6 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--est", type=Path, help="estimate: TUM / EuRoC csv / KITTI file, or run folder")
     p.add_argument("--align", choices=["se3", "sim3", "posyaw", "none"], default="posyaw",
                    help="alignment of the estimate (posyaw: 4-DoF, the VIO default)")
+    p.add_argument("--align-from", type=Path, default=None, metavar="RUN_A",
+                   help="apply the alignment of run A onto its ground truth (fitted as --align says) instead of "
+                        "fitting one: for a run localised in A's map (`vio run --map RUN_A`)")
     p.add_argument("--align-first-s", type=float, default=None, metavar="S",
                    help="align on the poses of the first S seconds only")
     p.add_argument("--t-max-diff", type=float, default=0.01, metavar="S", help="association tolerance [s]")
@@ -42,6 +45,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="choose RPE pairs on the aligned estimate (evo's default) instead of the ground truth")
     p.add_argument("--segments", type=float, nargs="+", default=None, metavar="L",
                    help="sub-trajectory lengths [m] (default 7 14 21 28 35, EuRoC)")
+    p.add_argument("--no-segments", action="store_true",
+                   help="no sub-trajectory errors (ATE and RPE only, the work of evo_ape + evo_rpe)")
     p.add_argument("--segments-pct", type=float, nargs="*", default=None, metavar="P",
                    help="lengths in %% of the ground-truth path (no value: 10 20 30 40 50, rpg)")
     p.add_argument("--times", type=Path, default=None, help="KITTI times.txt for KITTI pose files")
@@ -91,6 +96,16 @@ def _load(path: Path, role: str, times: Path | None, drop_duplicates: bool):
     policy = DuplicatePolicy.KEEP_FIRST if drop_duplicates else DuplicatePolicy.ERROR
     if not path.exists():
         raise DatasetError(path, "not found")
+    from vio.datasets.rosmsg import is_bag
+
+    if role == "gt" and is_bag(path):  # a run made from a ROS bag: its ground-truth topic
+        from vio.datasets.bag import read_bag_ground_truth
+
+        gt = read_bag_ground_truth(path)
+        if gt is None or len(gt) == 0:
+            raise DatasetError(path, "this bag has no ground-truth topic (TransformStamped/PoseStamped named like "
+                                     "vicon or groundtruth); pass --gt FILE")
+        return gt
     if path.is_dir():
         if _is_run_dir(path):
             if role == "est":
@@ -133,15 +148,16 @@ def _config(args: argparse.Namespace):
         rpe=specs,
         rel_delta_tol=args.rel_delta_tol,
         pairs_from_reference=not args.pairs_from_estimate,
-        segments_m=tuple(args.segments) if args.segments else EUROC_SEGMENTS_M,
-        segments_pct=pct,
+        segments_m=() if args.no_segments else tuple(args.segments) if args.segments else EUROC_SEGMENTS_M,
+        segments_pct=None if args.no_segments else pct,
     )
 
 
 def run(args: argparse.Namespace) -> int:
     from vio.errors import ConfigError, DatasetError
-    from vio.eval.evaluate import evaluate
+    from vio.eval.evaluate import alignment_of, evaluate
     from vio.eval.report import summary_table, write_report
+    from vio.health import read_events
 
     cfg = _config(args)
     loops = None
@@ -170,8 +186,16 @@ def run(args: argparse.Namespace) -> int:
     inputs.update({"gt": str(gt_path), "est": str(est_path)})
     if args.times is not None:
         inputs["times"] = str(args.times)
-    res = evaluate(gt, est, cfg)
-    rep = write_report(res, out, inputs=inputs, loops=loops, plots=not args.no_plots)
+    fixed = None
+    if args.align_from is not None:
+        if not _is_run_dir(args.align_from):
+            raise DatasetError(args.align_from, "--align-from needs a run folder of `vio run`")
+        fixed = alignment_of(_load(args.align_from, "gt", None, args.drop_duplicates),
+                             _load(args.align_from, "est", None, args.drop_duplicates), cfg)
+        inputs["align_from"] = str(args.align_from)
+    res = evaluate(gt, est, cfg, alignment=fixed)
+    events = read_events(Path(run_dir or est_path) / "frames.csv") if _is_run_dir(run_dir or est_path) else None
+    rep = write_report(res, out, inputs=inputs, loops=loops, plots=not args.no_plots, events=events)
     print(summary_table(res, rep))
     print(f"report: {out}")
     return 0

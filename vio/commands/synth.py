@@ -5,8 +5,11 @@ A textured room rendered through the real EuRoC V1_01 stereo calibration
 and a 17-column ground truth with the true biases. ``--loop`` flies a closed
 path that revisits its start at least twice. ``--trajectory GT_TUM --imu
 IMU_CSV`` (semi-real) renders along a real trajectory and copies the real IMU
-rows as-is (ground-truth biases unknown: written as zeros). The folder is
-written atomically: an interrupted run leaves nothing behind.
+rows as-is (ground-truth biases unknown: written as zeros). ``--scene-seed N``
+fixes the room, so sessions with other ``--seed`` values fly other paths
+through the same room, in the same ground-truth world frame (map, then
+localise). The folder is written atomically: an interrupted run leaves nothing
+behind.
 """
 
 from __future__ import annotations
@@ -24,6 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("out_dir", type=Path, metavar="OUT_DIR", help="output folder (gets OUT_DIR/mav0/...)")
     p.add_argument("--seconds", type=float, default=30.0, help="sequence length [s] (default 30)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--scene-seed", type=int, default=None, metavar="N",
+                   help="room seed (default: drawn from --seed); same N + other --seed = another flight "
+                        "through the same room, same ground-truth world frame")
     p.add_argument("--loop", action="store_true", help="closed path revisiting the start at least twice (>= 24.5 s)")
     p.add_argument("--static-start", type=float, default=2.0, metavar="S",
                    help="standstill at the start [s] for static initialisation (default 2.0)")
@@ -32,6 +38,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="semi-real: render along this body trajectory (TUM); needs --imu")
     p.add_argument("--imu", type=Path, default=None, metavar="IMU_CSV",
                    help="semi-real: copy this EuRoC imu0/data.csv (rows covering the span); needs --trajectory")
+    p.add_argument("--rig", choices=("euroc", "tumvi"), default="euroc",
+                   help="euroc: V1_01 752x480 radtan pair (default); tumvi: TUM-VI 512x512 equidistant fisheye pair, "
+                        "BMI160 IMU, ground truth in mocap0 (simulated flights only)")
+    p.add_argument("--start", type=float, default=0.0, metavar="S",
+                   help="semi-real: skip the first S seconds of --trajectory (with --scene-seed, windows share one room)")
     p.set_defaults(func=run)
 
 
@@ -44,8 +55,8 @@ def run(args: argparse.Namespace) -> int:
     if (args.trajectory is None) != (args.imu is None):
         raise ConfigError("--trajectory and --imu go together (semi-real mode)")
     cfg = SynthConfig(
-        seconds=args.seconds, seed=args.seed, loop=args.loop, static_start_s=args.static_start,
-        motion_blur=args.motion_blur,
+        seconds=args.seconds, seed=args.seed, scene_seed=args.scene_seed, start_s=args.start, loop=args.loop, static_start_s=args.static_start,
+        motion_blur=args.motion_blur, rig=args.rig,
         trajectory_tum=None if args.trajectory is None else str(args.trajectory),
         imu_csv=None if args.imu is None else str(args.imu),
     )
