@@ -330,10 +330,6 @@ class BackendConfig:
         relinearize_threshold: iSAM2 relinearisation threshold (tangent-space units).
         relinearize_skip: iSAM2 checks relinearisation every this many updates.
         extra_iterations: additional iSAM2 ``update()`` calls per keyframe.
-        max_keyframe_gap_s: create a keyframe at least this often, even without
-            the frontend asking (bounds IMU-only propagation) [s]. Measured from the backend's
-            own last keyframe (which includes the initialisation frame the frontend did not
-            choose), so it is not the same rule as ``frontend.kf_max_gap_s``.
         max_consecutive_failures: solver failures in a row before ``EstimatorError``.
         max_speed_m_s: a keyframe velocity above this counts as a solver failure (divergence).
         init_mode: how the first state is found.
@@ -351,7 +347,6 @@ class BackendConfig:
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
     extra_iterations: int = 0
-    max_keyframe_gap_s: float = 0.5
     max_consecutive_failures: int = 3
     max_speed_m_s: float = 30.0
     init_mode: InitMode = InitMode.AUTO
@@ -368,7 +363,7 @@ class BackendConfig:
     pose_covariance_every: int = 4
 
     def __post_init__(self) -> None:
-        _positive(self, "backend", "lag_s", "relinearize_threshold", "max_keyframe_gap_s", "max_speed_m_s",
+        _positive(self, "backend", "lag_s", "relinearize_threshold", "max_speed_m_s",
                   "imu_gap_s")
         _require(self.relinearize_skip >= 1, "backend.relinearize_skip", "must be >= 1", self.relinearize_skip)
         _require(self.extra_iterations >= 0, "backend.extra_iterations", "must be >= 0", self.extra_iterations)

@@ -226,7 +226,7 @@ class FrameLog:
 
     # ------------------------------------------------------------------ frame records
     def record_preinit(self, t_ns: int) -> None:
-        """A frame before initialisation (it gets a pose inside the static window, or from :meth:`set_preinit_poses`)."""
+        """A frame before initialisation (posed inside the static window, or by :meth:`set_preinit_poses`)."""
         self._preinit.append(int(t_ns))
         self._next_frame()
 

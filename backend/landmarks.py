@@ -8,7 +8,8 @@ by stereo triangulation from the pose of its first keyframe and gets one
 pixel noise) per keyframe. Explicit landmarks were chosen over
 ``SmartStereoProjectionPoseFactor`` (not benchmarked): they give the map and
 per-factor outlier removal directly, and smart factors that reference
-marginalised poses break the fixed-lag smoother (gtsam#1976).
+marginalised poses break the fixed-lag smoother (their linearisation keeps pointing at keys the
+window has dropped).
 
 Landmarks are stamped with their last observation [s, relative to the first
 keyframe]. After an update, a landmark whose new factors reproject worse than

@@ -18,7 +18,7 @@ the trajectory. Tangent order is GTSAM's (rotation, translation), body frame.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -27,7 +27,7 @@ import numpy as np
 from vio.errors import EstimatorError
 from vio.types import LoopConstraint
 
-from .posegraph import PoseGraphConfig, RobustMode, X, odometry_sigmas
+from .posegraph import PoseGraphConfig, RobustMode, X, odometry_sigmas, robust_optimize
 
 GAUGE_SIGMA = 10.0  # [rad] and [m]: std of the gauge prior on the first keyframe
 
@@ -64,13 +64,16 @@ class MapGraphResult:
 
 
 def optimize_in_map(T_odom_B: np.ndarray, loops: Sequence[LoopConstraint], anchors: Sequence[MapAnchor],
-                    initial: np.ndarray, cfg: PoseGraphConfig | None = None) -> MapGraphResult:
+                    initial: np.ndarray, cfg: PoseGraphConfig | None = None,
+                    weak_edges: Mapping[int, np.ndarray] | None = None) -> MapGraphResult:
     """Optimise this run's keyframes against the map.
 
     Args:
         T_odom_B: (N, 4, 4) odometry keyframe poses (odometry frame) [m]: the relative poses.
         loops: loops between this run's keyframes; anchors: matches to the map (at least one).
         initial: (N, 4, 4) initial poses in the map frame [m].
+        weak_edges: odometry edge k (keyframe k -> k + 1) -> its (6,) std (rot [rad], trans [m]), for
+            the edges across a long tracking loss (as in ``optimize_pose_graph``).
     """
     cfg = cfg or PoseGraphConfig()
     T = np.asarray(T_odom_B, np.float64).reshape(-1, 4, 4)
@@ -88,7 +91,8 @@ def optimize_in_map(T_odom_B: np.ndarray, loops: Sequence[LoopConstraint], ancho
         values.insert(X(k), gtsam.Pose3(init[k]))
     graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(init[0]), gtsam.noiseModel.Isotropic.Sigma(6, GAUGE_SIGMA)))
     for k in range(n - 1):
-        noise = gtsam.noiseModel.Diagonal.Sigmas(odometry_sigmas(T[k], T[k + 1], cfg))
+        sig = weak_edges[k] if weak_edges and k in weak_edges else odometry_sigmas(T[k], T[k + 1], cfg)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
         graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), gtsam.Pose3(np.linalg.inv(T[k]) @ T[k + 1]), noise))
     n_known = graph.size()
 
@@ -106,26 +110,9 @@ def optimize_in_map(T_odom_B: np.ndarray, loops: Sequence[LoopConstraint], ancho
         graph.add(gtsam.PriorFactorPose3(X(a.query_kf), gtsam.Pose3(a.T_map_B), robust(a.covariance)))
     m = len(loops) + len(anchors)
     weights = np.ones(m)
-    lm = gtsam.LevenbergMarquardtParams()
-    lm.setMaxIterations(cfg.max_iterations)
-    try:
-        if cfg.robust is RobustMode.GNC_TLS:
-            params = gtsam.GncLMParams(lm)
-            params.setLossType(gtsam.GncLossType.TLS)
-            params.setKnownInliers(list(range(n_known)))
-            opt = gtsam.GncLMOptimizer(graph, values, params)
-            opt.setInlierCostThresholdsAtProbability(cfg.inlier_probability)
-            est = opt.optimize()
-            weights = np.asarray(opt.getWeights())[n_known:].astype(float)
-            keep = gtsam.NonlinearFactorGraph()  # plain LM over the known inliers and the kept matches
-            for i in range(graph.size()):
-                if i < n_known or weights[i - n_known] > 0.5:
-                    keep.add(graph.at(i))
-            est = gtsam.LevenbergMarquardtOptimizer(keep, est, lm).optimize()
-        else:
-            est = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
-    except RuntimeError as err:
-        raise EstimatorError(f"map pose graph: optimisation failed ({err})") from err
+    est, w = robust_optimize(graph, values, n_known, cfg, "map pose graph")
+    if w is not None:
+        weights = w
     out = np.stack([est.atPose3(X(k)).matrix() for k in range(n)])
     inl = weights > 0.5
     return MapGraphResult(out, inl[:len(loops)], inl[len(loops):], (time.perf_counter() - tic) * 1e3)

@@ -115,28 +115,9 @@ def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequ
         graph.add(gtsam.BetweenFactorPose3(X(lc.match_kf), X(lc.query_kf), gtsam.Pose3(lc.T_match_query), noise))
     m = len(loops)
     weights = np.ones(m)
-    lm = gtsam.LevenbergMarquardtParams()
-    lm.setMaxIterations(cfg.max_iterations)
-    try:
-        if cfg.robust is RobustMode.GNC_TLS and m > 0:
-            params = gtsam.GncLMParams(lm)
-            params.setLossType(gtsam.GncLossType.TLS)
-            params.setKnownInliers(list(range(n_known)))
-            opt = gtsam.GncLMOptimizer(graph, values, params)
-            opt.setInlierCostThresholdsAtProbability(cfg.inlier_probability)
-            est = opt.optimize()
-            weights = np.asarray(opt.getWeights())[n_known:].astype(float)
-            # final refinement: plain LM over the odometry and the inlier loops only (GNC leaves
-            # outliers with small but non-zero weights)
-            keep = gtsam.NonlinearFactorGraph()
-            for i in range(graph.size()):
-                if i < n_known or weights[i - n_known] > 0.5:
-                    keep.add(graph.at(i))
-            est = gtsam.LevenbergMarquardtOptimizer(keep, est, lm).optimize()
-        else:
-            est = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
-    except RuntimeError as err:
-        raise EstimatorError(f"posegraph: optimisation failed ({err})") from err
+    est, w = robust_optimize(graph, values, n_known, cfg, "posegraph", gnc=m > 0)
+    if w is not None:
+        weights = w
     out = np.stack([est.atPose3(X(k)).matrix() for k in range(n)])
     if cfg.robust is RobustMode.HUBER and m > 0:
         # report the loops the kernel down-weighted below half as outliers
@@ -145,6 +126,36 @@ def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequ
             w = f.noiseModel().weight(f.unwhitenedError(est)) if hasattr(f.noiseModel(), "weight") else 1.0
             weights[i] = float(np.min(w)) if np.ndim(w) else float(w)
     return PoseGraphResult(out, weights > 0.5, weights, (time.perf_counter() - tic) * 1e3)
+
+
+def robust_optimize(graph, values, n_known: int, cfg: PoseGraphConfig, what: str, gnc: bool = True):
+    """Optimise a pose graph whose first ``n_known`` factors are trusted (odometry, priors) and whose
+    others (loops, map anchors) may be wrong.
+
+    With ``RobustMode.GNC_TLS`` (and ``gnc``): graduated non-convexity with a truncated-least-squares
+    loss, then plain Levenberg-Marquardt over the trusted factors and the kept ones only (GNC leaves
+    outliers with small but non-zero weights). Returns (gtsam.Values, (m,) weights of the untrusted
+    factors or None without GNC); a solver failure is an EstimatorError naming ``what``.
+    """
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(cfg.max_iterations)
+    try:
+        if cfg.robust is RobustMode.GNC_TLS and gnc:
+            params = gtsam.GncLMParams(lm)
+            params.setLossType(gtsam.GncLossType.TLS)
+            params.setKnownInliers(list(range(n_known)))
+            opt = gtsam.GncLMOptimizer(graph, values, params)
+            opt.setInlierCostThresholdsAtProbability(cfg.inlier_probability)
+            est = opt.optimize()
+            weights = np.asarray(opt.getWeights())[n_known:].astype(float)
+            keep = gtsam.NonlinearFactorGraph()
+            for i in range(graph.size()):
+                if i < n_known or weights[i - n_known] > 0.5:
+                    keep.add(graph.at(i))
+            return gtsam.LevenbergMarquardtOptimizer(keep, est, lm).optimize(), weights
+        return gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize(), None
+    except RuntimeError as err:
+        raise EstimatorError(f"{what}: optimisation failed ({err})") from err
 
 
 def correct_trajectory(traj: Trajectory, kf_t_ns: np.ndarray, T_odom_kf: np.ndarray, T_map_kf: np.ndarray) -> Trajectory:

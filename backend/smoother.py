@@ -18,10 +18,9 @@ last good keyframe state with priors plus the new IMU (or visual link) factors (
 re-created from the next observations) and the reset is counted;
 ``max_consecutive_failures`` in a row raise :class:`vio.errors.EstimatorError`.
 
-Frames without observations propagate with the IMU; keyframes come at least every
-``max_keyframe_gap_s``. The online estimate of a non-keyframe is the IMU prediction from the
-latest optimised keyframe; :meth:`Smoother.trajectory` re-propagates it from the *final*
-estimate of the preceding keyframe.
+Keyframes come at least every ``max_keyframe_gap_s`` (handed over by the pipeline). A non-keyframe's
+online estimate is the IMU prediction from the latest optimised keyframe, re-propagated from the final
+estimate by :meth:`Smoother.trajectory`.
 """
 
 from __future__ import annotations
@@ -67,6 +66,7 @@ class Smoother:
         landmark_table: the landmark table to use (default: a :class:`LandmarkTable` from ``cfg``).
         nested: this smoother poses the frames before another one's IMU initialisation (no warnings
             of its own about the stereo-only mode).
+        max_keyframe_gap_s: the frontend's keyframe time gap [s]; None: only ``obs.is_keyframe`` decides.
 
     Attributes:
         frames: the frame log (IMU per frame, preintegration, frame poses).
@@ -74,8 +74,10 @@ class Smoother:
     """
 
     def __init__(self, camera: RectifiedStereoCamera, noise: ImuNoise | None, cfg: BackendConfig | None = None, *,
-                 landmark_table: LandmarkTable | None = None, nested: bool = False) -> None:
+                 landmark_table: LandmarkTable | None = None, nested: bool = False,
+                 max_keyframe_gap_s: float | None = None) -> None:
         self.cfg = cfg or BackendConfig()
+        self.max_keyframe_gap_s = max_keyframe_gap_s  # frontend.kf_max_gap_s, from the pipeline (None: flags decide)
         self.camera = camera
         self.noise = noise
         self.uses_imu = noise is not None and self.cfg.use_imu
@@ -105,7 +107,7 @@ class Smoother:
         self._covs = KeyframeCovariances(c.pose_covariance_every)
         # real sensor streams
         self._nested = nested
-        self._pre = PreinitOdometry(camera, c) if self.uses_imu and not nested else None
+        self._pre = PreinitOdometry(camera, c, max_keyframe_gap_s) if self.uses_imu and not nested else None
         self._streams = StreamLog(self.uses_imu)
         self._last_est: FrameEstimate | None = None
 
@@ -209,10 +211,8 @@ class Smoother:
             "zupt_keyframes": self._zupt.count,
             "landmarks_total": len(lms),
             "landmarks_in_window": lms.in_window(self._t_rel(self._kfs[-1].t_ns)) if self._kfs else 0,
-            "window_keys_last": self._window_sizes[-1] if self._window_sizes else 0,
-            "window_keys_max": max(self._window_sizes) if self._window_sizes else 0,
-            "update_ms": summarize(self._update_ms),
-            "update_cpu_ms": summarize(self._update_cpu_ms),
+            "window_keys_last": (self._window_sizes or [0])[-1], "window_keys_max": max(self._window_sizes or [0]),
+            "update_ms": summarize(self._update_ms), "update_cpu_ms": summarize(self._update_cpu_ms),
             "frame_ms": summarize(self._frame_ms),
             "pose_covariance": self._covs.stats(),
         }
@@ -263,7 +263,7 @@ class Smoother:
         self._streams.imu_ok(t)
         nav_pred = self.frames.predict(last)
         gap = (t - last.t_ns) * 1e-9
-        if not (obs.is_keyframe or gap >= self.cfg.max_keyframe_gap_s):
+        if not (obs.is_keyframe or gap >= (self.max_keyframe_gap_s or np.inf)):
             self.frames.record(t, len(self._kfs) - 1, is_keyframe=False)
             return FrameEstimate(t, nav_pred.pose().matrix(), np.asarray(nav_pred.velocity()), False, None)
         k = self._add_keyframe(obs, nav_pred)
@@ -297,7 +297,7 @@ class Smoother:
         v = (T[:3, 3] - prev.T_W_B[:3, 3]) / dt_prev if fit is not None else np.asarray(prev.v_W)
         gap = (t - last.t_ns) * 1e-9
         resume = self.uses_imu and self.frames.frame_imu_ok  # the IMU is whole again: restart it here
-        if not (obs.is_keyframe or gap >= self.cfg.max_keyframe_gap_s or resume):
+        if not (obs.is_keyframe or gap >= (self.max_keyframe_gap_s or np.inf) or resume):
             self.frames.record(t, len(self._kfs) - 1, is_keyframe=False, T_base_B=np.linalg.inv(last.T_W_B()) @ T)
             return FrameEstimate(t, T, v, False, None, self._streams.status)
         k = len(self._kfs)

@@ -47,7 +47,7 @@ def gap_text(t_ns: int, t_first_ns: int | None) -> str:
 
 
 def gap_back_text(gap: dict, t_first_ns: int | None) -> str:
-    """Warning for the frame where the IMU is back after ``gap`` (keys t_start_ns, t_end_ns, frames, visual_keyframes)."""
+    """Warning for the frame where the IMU is back after ``gap`` (a :class:`StreamLog` gap episode)."""
     dur = (gap["t_end_ns"] - gap["t_start_ns"]) * 1e-9
     return (f"backend: IMU back at +{_rel(gap['t_end_ns'], t_first_ns):.3f} s: a {dur:.3f} s IMU gap was bridged "
             f"with vision ({gap['frames']} frames, {gap['visual_keyframes']} visual keyframes)")
@@ -61,9 +61,11 @@ class PreinitOdometry:
         cfg: the backend configuration (its stereo-only copy runs the nested smoother).
     """
 
-    def __init__(self, camera: RectifiedStereoCamera, cfg: BackendConfig) -> None:
+    def __init__(self, camera: RectifiedStereoCamera, cfg: BackendConfig, max_keyframe_gap_s: float | None = None
+                 ) -> None:
         self.camera = camera
         self.cfg = replace(cfg, use_imu=False)
+        self.max_keyframe_gap_s = max_keyframe_gap_s
         self._sm = None
         self._failed = False
 
@@ -74,7 +76,7 @@ class PreinitOdometry:
         if self._sm is None:
             from .smoother import Smoother  # the smoother owns this object
 
-            self._sm = Smoother(self.camera, None, self.cfg, nested=True)
+            self._sm = Smoother(self.camera, None, self.cfg, nested=True, max_keyframe_gap_s=self.max_keyframe_gap_s)
         try:
             self._sm.add_frame(obs)
         except EstimatorError as err:

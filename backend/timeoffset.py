@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING
@@ -47,7 +48,7 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger("vio.backend.timeoffset")
 
-_SUBSTEPS = 16  # rotation integration steps per frame interval (piecewise-linear gyro, midpoint rule)
+_SUBSTEPS = 8  # rotation integration steps per frame interval (piecewise-linear gyro, midpoint rule)
 _HUBER = 1.345
 _GN_ITERATIONS = 8
 _HAC_LAG = 5
@@ -69,6 +70,7 @@ class TimeOffsetEstimator:
         self.sigma_s: float | None = None
         self.bias_gyro = np.zeros(3)
         self.solves = 0
+        self.solve_cpu_s = 0.0  # process CPU time of the solves [s]
         self.changes = 0
         self._t: list[np.ndarray] = []  # raw gyro (IMU clock)
         self._w: list[np.ndarray] = []
@@ -140,7 +142,9 @@ class TimeOffsetEstimator:
         t1 = np.array([p[1] for p in pairs], np.int64)
         R_vis = Rotation.from_matrix(np.stack([p[2] for p in pairs]))
         td0 = self.estimate_s if self.estimate_s is not None else self.applied_ns * 1e-9
+        tic = time.process_time()
         sol = solve_time_offset(t_g, w_g, t0, t1, R_vis, td0, self.bias_gyro, self.cfg.max_abs_s)
+        self.solve_cpu_s += time.process_time() - tic
         self.solves += 1
         if sol is None:
             return
@@ -169,15 +173,13 @@ class TimeOffsetEstimator:
             keep = b.t_ns > raw.t_ns[-1]
             raw = ImuBatch(np.concatenate([raw.t_ns, b.t_ns[keep]]), np.concatenate([raw.gyro_rad_s, b.gyro_rad_s[keep]]),
                            np.concatenate([raw.acc_m_s2, b.acc_m_s2[keep]]))
-        new = Smoother(backend.camera, backend.noise, backend.cfg)
+        new = Smoother(backend.camera, backend.noise, backend.cfg, max_keyframe_gap_s=backend.max_keyframe_gap_s)
         td = self.applied_ns
         for i, obs in enumerate(log):
             if i > 0:
-                start = max(int(log[i - 1].t_ns) + td, int(raw.t_ns[0]))
-                end = min(int(obs.t_ns) + td, int(raw.t_ns[-1]))
-                if end > start:
-                    s = raw.slice(start, end)
-                    new.add_imu(ImuBatch(s.t_ns - td, s.gyro_rad_s, s.acc_m_s2))
+                batch = camera_time_batch(raw, int(log[i - 1].t_ns), int(obs.t_ns), td, backend.cfg.imu_gap_s * 1e9)
+                if batch is not None:
+                    new.add_imu(batch)
             new.add_frame(obs)
         same = [k.t_ns for k in new.keyframes()] == [k.t_ns for k in backend.keyframes()]
         self.replayed = same
@@ -191,8 +193,8 @@ class TimeOffsetEstimator:
         return self.applied_ns
 
     def finish(self) -> dict:
-        """:meth:`stats`, with a warning when the applied offset exceeds 5 ms (clocks not synchronised)."""
-        if abs(self.applied_ns) > 5_000_000:
+        """:meth:`stats`, with a warning when the estimated offset exceeds 5 ms (clocks not synchronised)."""
+        if self.cfg.estimate and abs(self.applied_ns) > 5_000_000:
             sig = "" if self.sigma_s is None else f" ± {self.sigma_s * 1e3:.2f}"
             warn(f"camera-IMU time offset estimated at {self.applied_ns * 1e-6:+.2f} ms{sig} "
                  "(t_imu = t_cam + offset): check synchronisation")
@@ -207,6 +209,7 @@ class TimeOffsetEstimator:
             "time_offset_initial_s": self.cfg.initial_s,
             "time_offset_estimated": self.cfg.estimate,
             "time_offset_solves": self.solves,
+            "time_offset_solve_cpu_s": self.solve_cpu_s,
             "time_offset_changes": self.changes,
             "time_offset_pairs": self.pairs_used,
             "time_offset_replayed": self.replayed,
@@ -273,7 +276,7 @@ def solve_time_offset(t_gyro_ns: np.ndarray, w_gyro: np.ndarray, t0_ns: np.ndarr
         bias += dx[1:]
         if not np.isfinite(td) or abs(td) > max_abs_s:
             return None
-        if abs(dx[0]) < 1e-7:
+        if abs(dx[0]) < 1e-6:
             break
     m = int(ok.sum())
     # sandwich covariance H^-1 S H^-1 with a Newey-West S (Bartlett weights over _HAC_LAG neighbours): the
@@ -295,6 +298,25 @@ def solve_time_offset(t_gyro_ns: np.ndarray, w_gyro: np.ndarray, t0_ns: np.ndarr
     return td, sigma, bias, m
 
 
+def camera_time_batch(raw: ImuBatch, t0_ns: int, t1_ns: int, td_ns: int, gap_ns: float) -> ImuBatch | None:
+    """The IMU of camera interval ``[t0, t1]`` [ns]: raw ``[t0 + td, t1 + td]`` (ends interpolated, never across
+    an IMU gap longer than ``gap_ns``: :meth:`ImuBatch.between`) restamped by ``-td``. A start before the raw samples holds the first one (the IMU of a first frame with ``td < 0``
+    began before the first batch the reader gives); an end past them stops there (the frame log holds it)."""
+    if len(raw) == 0:
+        return None
+    start = max(t0_ns + td_ns, int(raw.t_ns[0]))
+    end = min(t1_ns + td_ns, int(raw.t_ns[-1]))
+    if end <= start:
+        return None
+    s = raw.between(start, end, gap_ns)
+    if s is None:
+        return None
+    t, g, a = s.t_ns - td_ns, s.gyro_rad_s, s.acc_m_s2
+    if t[0] > t0_ns:
+        t, g, a = np.r_[t0_ns, t], np.vstack([g[:1], g]), np.vstack([a[:1], a])
+    return ImuBatch(t, g, a)
+
+
 class ImuRetimer:
     """``(frame, IMU since the previous frame)`` pairs with the IMU in camera time (``t_imu - t_d``).
 
@@ -305,7 +327,8 @@ class ImuRetimer:
     """
 
     def __init__(self, source: Iterator[tuple[StereoFrame, ImuBatch | None]], offset_ns: Callable[[], int],
-                 on_raw_imu: Callable[[ImuBatch], None] | None = None) -> None:
+                 on_raw_imu: Callable[[ImuBatch], None] | None = None, gap_ns: float = 25e6) -> None:
+        self._gap_ns = float(gap_ns)
         self._source = source
         self._offset_ns = offset_ns
         self._on_raw = on_raw_imu
@@ -372,13 +395,8 @@ class ImuRetimer:
             pass
         self._queue.popleft()
         out = None
-        raw = self._raw
-        if self._t_prev is not None and raw is not None and len(raw):
-            start = max(self._t_prev + td, int(raw.t_ns[0]))
-            end = min(t + td, int(raw.t_ns[-1]))
-            if end > start:
-                s = raw.slice(start, end)
-                out = ImuBatch(s.t_ns - td, s.gyro_rad_s, s.acc_m_s2)
+        if self._t_prev is not None and self._raw is not None:
+            out = camera_time_batch(self._raw, self._t_prev, t, td, self._gap_ns)
         self._t_prev = t
         self._trim(t + td - 10**9)
         return frame, out

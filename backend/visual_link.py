@@ -12,6 +12,8 @@ Frames: W world, B body; poses are (4, 4) ``T_W_B`` [m].
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
@@ -29,14 +31,14 @@ def _point_key(i: int) -> int:
     return gtsam.symbol("q", i)
 
 
-def fit_pose(table: LandmarkTable, obs: FrameObservations, kf_pose, T_guess: np.ndarray,
+def fit_pose(table: LandmarkTable, obs: FrameObservations, kf_pose: Callable[[int], np.ndarray], T_guess: np.ndarray,
              cfg: VisualLinkConfig) -> tuple[np.ndarray, int] | None:
     """(4, 4) T_W_B of the frame ``obs`` from its tracks with known 3-D points, and the inlier count.
 
     Levenberg-Marquardt from ``T_guess`` on the table's robust stereo factors (left-image projection
-    factors for tracks without a right pixel in this frame), the points held
-    fixed by tight priors. None when fewer than ``cfg.min_points`` points are known, or fewer
-    reproject within the table's outlier threshold afterwards.
+    factors for tracks without a right pixel in this frame), the points held fixed by tight priors;
+    ``kf_pose(j)`` is keyframe j's current (4, 4) pose. None when fewer than ``cfg.min_points`` points
+    are known, or fewer reproject within the table's outlier threshold afterwards.
     """
     rows, P_W, stereo = table.known_points(obs, kf_pose)
     if len(rows) < cfg.min_points:

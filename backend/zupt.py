@@ -66,7 +66,7 @@ class ZeroVelocityUpdater:
         return st is not None and motion_reason(st, self._test_cfg, self.g, bias_gyro) is None
 
     def skip(self) -> None:
-        """A keyframe without an IMU window (an IMU gap): no factors, and the next keyframe has no static predecessor."""
+        """A keyframe without an IMU window (an IMU gap): no factors; the next one has no static predecessor."""
         self._last_kf_static = False
 
     def add_factors(self, k: int, t_ns: int, bias_gyro: np.ndarray, graph: gtsam.NonlinearFactorGraph) -> None:

@@ -117,9 +117,7 @@ def format_table(seq: str, rows: list[dict]) -> str:
 
 
 def main() -> int:
-    from vio.datasets.euroc import open_euroc
-    from vio.datasets.trajectory_io import read_tum
-    from vio.sequences import SEQUENCES, bench_dataset, find_shared
+    from vio.sequences import open_named
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sequences", nargs="+", help="vio bench names or ASL folders")
@@ -130,12 +128,7 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     tables, everything = [], {}
     for name in args.sequences:
-        if name in SEQUENCES:
-            dataset, gt_path = bench_dataset(SEQUENCES[name], find_shared(None))
-        else:
-            dataset, gt_path = Path(name), None
-        seq = open_euroc(dataset)
-        gt = read_tum(gt_path) if gt_path else seq.ground_truth
+        dataset, seq, gt = open_named(name)
         duration = float(seq.frame_t_ns[-1] - seq.frame_t_ns[0]) * 1e-9
         rows = bench_sequence(Path(dataset), gt, duration, args.run_args.split(), args.only)
         everything[name] = rows

@@ -1,11 +1,18 @@
-"""Frontend speed on the real shared EuRoC images (not a test; prints ms per stage).
+"""Frontend speed on the real shared EuRoC images (not a test; prints CPU ms per stage).
 
     python benchmarks/bench_frontend.py [--repeat 3] [--threads 1] [--outlier pnp] [--detector fast]
+    python benchmarks/bench_frontend.py --euroc ~/.cache/vio/synth-60s-seed0-gen2 --frames 400
+
+Times are this thread's CPU time (``thread_time``: a shared machine inflates wall time), the
+fastest of ``--repeat`` runs.
 
 Two sequences, both 752x480:
 
 * ``standing``: the 40 real V1_01 stereo frames as recorded (drone on the floor), with the
   real gyro rotation between frames.
+* ``--euroc DIR``: the first ``--frames`` stereo frames of any EuRoC folder (e.g. a cached
+  ``vio synth`` sequence), decoded up front, with the gyro rotation integrated from its IMU
+  (zero bias).
 * ``rotating``: real frame pairs, rectified, then re-rendered under a known camera rotation
   that oscillates at up to ~60 deg/s (pure rotation, infinite homography warp), fed through
   a distortion-free rig with the exact gyro rotation: image motion of 10-25 px per frame,
@@ -25,10 +32,12 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from vio.datasets.euroc import open_euroc
 from vio.datasets.sensor_yaml import read_camera_yaml
 from vio.frontend import Detector, FrontendConfig, OutlierRejection, StereoTracker
 from vio.frontend.rectify import Rectifier
 from vio.frontend.tracker import STAGES
+from vio.geometry import integrate_gyro
 from vio.types import CameraModel, StereoFrame, StereoRig
 
 ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_v101_head"
@@ -84,6 +93,17 @@ def gyro_rotations(root: Path, frames: list[StereoFrame]) -> list[np.ndarray]:
     return out
 
 
+def euroc_frames(root: Path, n: int) -> tuple[StereoRig, list[StereoFrame], list, float]:
+    """(rig, first ``n`` decoded frames, gyro rotations R_Bprev_Bcur, decode CPU ms per pair) of a EuRoC folder."""
+    seq = open_euroc(root)
+    frames, gyro = [], []
+    t0 = time.thread_time()
+    for _, (f, imu) in zip(range(n), seq.frames_with_imu()):
+        frames.append(f)
+        gyro.append(None if imu is None else integrate_gyro(imu, None))
+    return seq.rig, frames, gyro, (time.thread_time() - t0) * 1e3 / max(len(frames), 1)
+
+
 def run(name: str, rig: StereoRig, frames: list, gyro: list, cfg: FrontendConfig, repeat: int) -> None:
     best = None
     for _ in range(repeat):
@@ -91,9 +111,9 @@ def run(name: str, rig: StereoRig, frames: list, gyro: list, cfg: FrontendConfig
         for f, R in zip(frames, gyro):
             tracker.track(f, R)
         stats = tracker.stats()
-        if best is None or stats["ms_per_stage"]["total"]["mean"] < best["ms_per_stage"]["total"]["mean"]:
+        if best is None or stats["cpu_ms_per_stage"]["total"]["mean"] < best["cpu_ms_per_stage"]["total"]["mean"]:
             best = stats
-    ms = best["ms_per_stage"]
+    ms = best["cpu_ms_per_stage"]
     cells = "  ".join(f"{k} {ms[k]['mean']:5.2f}" for k in STAGES)
     feats = np.mean(best["features_per_frame"])
     stereo = np.mean(best["stereo_matches_per_frame"])
@@ -109,13 +129,20 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="cv2.setNumThreads (1 = the one-core budget)")
     ap.add_argument("--outlier", choices=[m.value for m in OutlierRejection], action="append")
     ap.add_argument("--detector", choices=[d.value for d in Detector], action="append")
-    ap.add_argument("--frames", type=int, default=80, help="length of the rotating sequence")
+    ap.add_argument("--frames", type=int, default=80, help="length of the rotating (or the --euroc) sequence")
     ap.add_argument("--stereo-skip-after-failures", type=int, default=FrontendConfig().stereo_skip_after_failures,
                     help="FrontendConfig.stereo_skip_after_failures (a huge value disables the skipping)")
     ap.add_argument("--no-kf-stereo", action="store_true",
                     help="skip the stereo_on_keyframes_only variant (default: time both)")
+    ap.add_argument("--euroc", type=Path, default=None, help="time this EuRoC folder instead (see above)")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
+    if args.euroc is not None:
+        rig, frames, gyro, decode_ms = euroc_frames(args.euroc, args.frames)
+        print(f"cv2 {cv2.__version__}, threads {cv2.getNumThreads()}, decode {decode_ms:.2f} ms CPU per stereo pair")
+        print("stage means in CPU ms per stereo frame (fastest of --repeat runs)")
+        run(args.euroc.name[:9], rig, frames, gyro, FrontendConfig(), args.repeat)
+        return
     rig, frames, decode_ms = load(args.data)
     gyro = gyro_rotations(args.data, frames)
     pin, rot_frames, rot_gyro = rotating_sequence(rig, frames, args.frames)

@@ -8,7 +8,8 @@ Each sequence runs once through ``vio run`` (odometry only unless ``--loop-closu
 ``OUT/NAME`` that already has ``trajectory_cov.txt`` is re-evaluated, not re-run). The NEES of
 ``trajectory_odom.txt`` (the poses the covariances belong to) is computed by :func:`vio.eval.nees.pose_nees`
 for the three alignments (``posyaw``: whole trajectory, as ov_eval; ``first``: the first pose, the
-estimator's own gauge; ``none``). A consistent estimator gives 3 for position and for orientation.
+estimator's own gauge; ``none``), and ``first`` counting only poses from 10 s on (after the
+initialisation transient). A consistent estimator gives 3 for position and for orientation.
 Prints a Markdown table and writes ``OUT/nees.json``.
 """
 
@@ -35,6 +36,8 @@ def evaluate_run(run: Path, dataset: Path) -> list[dict]:
     out = []
     for a in ALIGNMENTS:
         out.append(pose_nees(gt, est, t, C, alignment=a).summary() | {"run": str(run)})
+    # without the initialisation transient (the static start's tilt error, unmodelled by the first prior)
+    out.append(pose_nees(gt, est, t, C, alignment="first", since_s=10.0).summary() | {"run": str(run)})
     return out
 
 

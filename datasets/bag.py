@@ -25,9 +25,11 @@ import numpy as np
 from vio.datasets.bag_calib import resolve_calibration
 from vio.datasets.bag_image import decode_image
 from vio.datasets.bag_topics import BagTopics, detect_topics
-from vio.datasets.euroc import FRAME_DROP_FACTOR, Gap, StreamStats
+from vio.datasets.streamcheck import FRAME_DROP_FACTOR, Gap, StreamStats
+from vio.datasets.imu_stream import imu_between, imu_gap_threshold_ns
 from vio.datasets.rosmsg import ns_of, require_rosbags
 from vio.errors import DatasetError, VioError
+from vio.trajectory import span_indices
 from vio.types import ImuBatch, ImuNoise, StereoFrame, StereoRig, Trajectory
 from vio.warnings import warn
 
@@ -83,14 +85,7 @@ class BagSequence:
 
     def index_range(self, start_s: float = 0.0, seconds: float | None = None) -> range:
         """Indices of the frames in [first + start_s, first + start_s + seconds] (all after start if None)."""
-        if len(self) == 0:
-            return range(0)
-        t0 = int(self.frame_t_ns[0]) + int(round(start_s * 1e9))
-        i0 = int(np.searchsorted(self.frame_t_ns, t0, side="left"))
-        if seconds is None:
-            return range(i0, len(self))
-        i1 = int(np.searchsorted(self.frame_t_ns, t0 + int(round(seconds * 1e9)), side="right"))
-        return range(i0, max(i0, i1))
+        return span_indices(self.frame_t_ns, start_s, seconds)
 
     def frame(self, index: int) -> StereoFrame:
         """Decode paired frame ``index`` (0-based)."""
@@ -107,10 +102,12 @@ class BagSequence:
     def frames_with_imu(
         self, start_s: float = 0.0, seconds: float | None = None
     ) -> Iterator[tuple[StereoFrame, ImuBatch | None]]:
-        """Frames with the IMU batch covering [t_prev_frame, t_frame] (ends interpolated); None first."""
+        """Frames with the IMU batch covering [t_prev_frame, t_frame] (ends interpolated, never across an IMU
+        gap: the estimator sees the hole); None first."""
+        gap_ns = imu_gap_threshold_ns(self.imu.t_ns)
         prev: int | None = None
         for frame in self.frames(start_s, seconds):
-            batch = None if prev is None else self.imu.slice(prev, frame.t_ns)
+            batch = None if prev is None else imu_between(self.imu, prev, frame.t_ns, gap_ns)
             prev = frame.t_ns
             yield frame, batch
 

@@ -150,7 +150,8 @@ def resolve_calibration(
         if any(shift):
             warnings.append(
                 f"{kr.path}: timeshift_cam_imu {shift[0]:+.6f} s (cam0), {shift[1]:+.6f} s (cam1) recorded on the "
-                "sequence (timeshift_cam_imu_s) and NOT applied to the image stamps")
+                "sequence (timeshift_cam_imu_s), NOT applied to the image stamps; `vio run` starts its camera-IMU "
+                "offset estimate from cam0's value unless --time-offset is given")
     else:
         rig = _rig_from_bag(bag, camera_infos, tf_messages, imu_frame, rate_hz)
         source, shift, topics = f"CameraInfo + /tf_static of {bag}", None, (None, None)

@@ -117,6 +117,8 @@ def asl_to_bag(src: str | Path, dst: str | Path, storage: str | None = None) -> 
             else:
                 frame = seq.frame(i)
                 for name, cam, img in zip(CAM_FRAMES, (seq.rig.left, seq.rig.right), (frame.left, frame.right)):
+                    if img is None:  # a left image without its right partner: the bag keeps it unpaired too
+                        continue
                     w.write(f"/{name}/image_raw", t, image_msg(ts, t, name, img, i))
                     w.write(f"/{name}/camera_info", t, camera_info_msg(ts, t, name, cam))
     return Path(dst)

@@ -33,29 +33,9 @@ def imu_gap_threshold_ns(t_ns: np.ndarray) -> float:
 
 
 def imu_between(imu: ImuBatch, t0_ns: int, t1_ns: int, gap_ns: float) -> ImuBatch | None:
-    """The IMU for the frame interval [t0_ns, t1_ns]: :meth:`ImuBatch.slice` where the stream covers it and
-    both ends lie between samples closer than ``gap_ns``; else only the real samples inside, with an end
-    interpolated only where that is honest (None when nothing is left)."""
-    t = imu.t_ns
-    if len(t) == 0:
-        return None
-
-    def honest(x: int) -> bool:  # x lies inside the stream, between two samples closer than gap_ns
-        i = int(np.searchsorted(t, x, side="right"))
-        return (0 < i < len(t) and t[i] - t[i - 1] <= gap_ns) or (i > 0 and t[i - 1] == x)
-
-    ok0, ok1 = honest(int(t0_ns)), honest(int(t1_ns))
-    if ok0 and ok1:
-        return imu.slice(t0_ns, t1_ns)
-    inner = (t >= t0_ns) & (t <= t1_ns)
-    ts, g, a = t[inner], imu.gyro_rad_s[inner], imu.acc_m_s2[inner]
-    ends = [x for x, ok in ((int(t0_ns), ok0), (int(t1_ns), ok1)) if ok and (len(ts) == 0 or x not in (ts[0], ts[-1]))]
-    if ends:
-        ge, ae = imu.interpolate(np.asarray(ends, np.int64))
-        ts, g, a = np.concatenate([ts, ends]), np.concatenate([g, ge]), np.concatenate([a, ae])
-        order = np.argsort(ts, kind="stable")
-        ts, g, a = ts[order], g[order], a[order]
-    return ImuBatch(ts, g, a) if len(ts) and ts[-1] > t0_ns else None  # a lone sample at t0 covers nothing
+    """The IMU for the frame interval [t0_ns, t1_ns], never interpolated across a gap
+    (:meth:`vio.types.ImuBatch.between`)."""
+    return imu.between(t0_ns, t1_ns, gap_ns)
 
 
 def sort_small_reorders(table: Table, t: np.ndarray, stream: str, warnings: list[str]) -> np.ndarray:

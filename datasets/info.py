@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from vio.datasets.euroc import EurocSequence, Gap, StreamStats
+from vio.datasets.euroc import EurocSequence
+from vio.datasets.streamcheck import Gap, StreamStats
 from vio.datasets.table import ns_to_seconds_str
 from vio.types import CameraModel
 

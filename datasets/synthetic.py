@@ -22,7 +22,8 @@ Two modes (:class:`SynthMode`):
   zeros** (the README says so).
 
 Frames: world z up, gravity ``(0, 0, -9.81)`` m/s^2; body = IMU; EuRoC's default
-V1_01 calibration (752x480 radtan cameras, ``T_BS`` extrinsics, ADIS16448 noise).
+V1_01 calibration (752x480 radtan cameras, ``T_BS`` extrinsics, ADIS16448 noise); ``rig="tumvi"``:
+TUM-VI's 512x512 equidistant fisheye pair and BMI160 noise (:mod:`vio.datasets.tumvi`).
 Randomness: ``np.random.SeedSequence(seed).spawn(k)``, one stream per sensor.
 """
 

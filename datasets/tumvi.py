@@ -1,4 +1,5 @@
-"""The TUM-VI stereo rig (512x512 equidistant fisheye pair, BMI160 IMU) for the synthetic generator.
+"""TUM-VI specifics: its stereo rig (512x512 equidistant fisheye pair, BMI160 IMU) for the synthetic
+generator, and the calibration files a TUM-VI download keeps in ``ROOT/dso`` (:func:`read_dso_calibration`).
 
 Calibration copied from TUM-VI's 512x512 ``camchain-imucam`` (Kalibr: ``pinhole`` camera,
 ``equidistant`` distortion k1..k4, ``T_cam_imu``; ``T_BS`` = its inverse) and ``imu_config``.
@@ -9,6 +10,8 @@ ground truth and ``T_BS`` are TUM-VI's.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 
@@ -97,3 +100,17 @@ class MountedMotion:
     def angular_velocity(self, t_ns: np.ndarray) -> np.ndarray:
         """(N, 3) body rate in the turned body [rad/s]."""
         return self.motion.angular_velocity(t_ns) @ self.R
+
+
+def read_dso_calibration(root: Path) -> tuple[StereoRig, ImuNoise | None, Path] | None:
+    """TUM-VI's own calibration: ``ROOT/dso/camchain.yaml`` (Kalibr camchain: ``T_cam_imu``, equidistant
+    k1..k4) and ``ROOT/dso/imu_config.yaml`` (Kalibr IMU noise; None if absent) -> (rig, noise, dso folder),
+    or None when ``ROOT/dso/camchain.yaml`` does not exist. Cameras at TUM-VI's 20 Hz; body = IMU."""
+    from vio.datasets.kalibr import read_camchain, read_kalibr_imu
+
+    dso = Path(root) / "dso"
+    if not (dso / "camchain.yaml").is_file():
+        return None
+    rig = read_camchain(dso / "camchain.yaml", rate_hz=TUMVI_CAMERA_RATE_HZ).rig
+    noise = read_kalibr_imu(dso / "imu_config.yaml")[0] if (dso / "imu_config.yaml").is_file() else None
+    return rig, noise, dso

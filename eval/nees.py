@@ -68,7 +68,7 @@ class NeesResult:
 
 
 def pose_nees(gt: Trajectory, est: Trajectory, cov_t_ns: np.ndarray, cov: np.ndarray, alignment: str = "posyaw",
-              max_diff_ns: int = 10_000_000) -> NeesResult:
+              max_diff_ns: int = 10_000_000, since_s: float = 0.0) -> NeesResult:
     """NEES of ``est`` (poses with a covariance) against ``gt``.
 
     Args:
@@ -77,6 +77,8 @@ def pose_nees(gt: Trajectory, est: Trajectory, cov_t_ns: np.ndarray, cov: np.nda
         cov: (N, 6, 6) covariances, ROS order ``[dp_W, dtheta_W]``, world-frame perturbations.
         alignment: ``posyaw`` (whole trajectory), ``first`` (first matched pose) or ``none``.
         max_diff_ns: association tolerance between ``gt`` and ``est`` [ns].
+        since_s: report only poses this long after the first matched one [s] (the alignment uses all),
+            e.g. to leave out the initialisation transient.
     """
     if alignment not in ALIGNMENTS:
         raise EvalError(f"nees: alignment must be one of {ALIGNMENTS}, got {alignment!r}")
@@ -105,12 +107,16 @@ def pose_nees(gt: Trajectory, est: Trajectory, cov_t_ns: np.ndarray, cov: np.nda
     C_a = A @ C @ A.T
     dp = p_g - p_a
     dth = (Rotation.from_matrix(R_g) * Rotation.from_matrix(R_a).inv()).as_rotvec()
+    keep = (e.t_ns[j_est] - e.t_ns[j_est[0]]) >= int(round(since_s * 1e9))
+    if not keep.any():
+        raise EvalError(f"nees: no matched pose {since_s} s after the first")
+    dp, dth, C_a, j_est = dp[keep], dth[keep], C_a[keep], j_est[keep]
     nees_p = np.einsum("ki,ki->k", dp, np.linalg.solve(C_a[:, :3, :3], dp[:, :, None])[:, :, 0])
     nees_r = np.einsum("ki,ki->k", dth, np.linalg.solve(C_a[:, 3:, 3:], dth[:, :, None])[:, :, 0])
     return NeesResult(
         t_ns=e.t_ns[j_est], nees_pos=nees_p, nees_rot=nees_r,
         err_pos_m=np.linalg.norm(dp, axis=1), sd_pos_m=np.sqrt(np.trace(C_a[:, :3, :3], axis1=1, axis2=2)),
         err_rot_rad=np.linalg.norm(dth, axis=1), sd_rot_rad=np.sqrt(np.trace(C_a[:, 3:, 3:], axis1=1, axis2=2)),
-        alignment=alignment,
+        alignment=alignment if since_s <= 0 else f"{alignment}, after {since_s:g} s",
     )
 

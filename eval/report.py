@@ -46,6 +46,7 @@ PLOT_TITLES = {
     "rpy": "Orientation over time",
     "segments": "Relative error per sub-trajectory length",
     "rpe": "Relative pose error",
+    "occupancy": "Occupancy grid of the dense map (top down, with the trajectory)",
 }
 
 
@@ -89,7 +90,7 @@ def alignment_statement(res: EvalResult) -> str:
 
 
 def report_dict(res: EvalResult, inputs: dict[str, Any] | None = None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The content of ``report.json`` (issue 3 shape plus reproducibility keys)."""
+    """The content of ``report.json`` (metrics, alignment, association, plus reproducibility keys: tool and dependency versions)."""
     a, s = res.alignment, res.association
     cfg = res.config
     rpe = []
@@ -330,9 +331,11 @@ def write_report(
     plots: bool = True,
     extra: dict[str, Any] | None = None,
     events: Sequence[dict] | None = None,
+    images: dict[str, bytes] | None = None,
 ) -> dict[str, Any]:
     """Write the whole report folder atomically; returns the ``report.json`` content. ``events``: the
-    run's gaps, losses, resets and relocalisations (counted in the report, marked on the plots)."""
+    run's gaps, losses, resets and relocalisations (counted in the report, marked on the plots); ``images``:
+    further PNG pictures by name (the dense map's occupancy grid), added after the plots."""
     rep = report_dict(res, inputs, extra)
     if loops:
         rep["loop_closures"] = len(loops)
@@ -344,6 +347,7 @@ def write_report(
         from vio.eval.plots import render_all
 
         pngs = render_all(res, loops, events)
+        pngs.update(images or {})
     with atomic_output_dir(out_dir) as tmp:
         (tmp / "report.json").write_text(json.dumps(rep, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         (tmp / "per_pose_errors.csv").write_text(per_pose_csv(res), encoding="utf-8")

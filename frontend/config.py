@@ -3,27 +3,16 @@
 Units are in the names: ``_px`` pixels of the *rectified* images, ``_m`` metres,
 ``_s`` seconds. Modes are enums. :func:`vio.configtools.from_mapping` fills it
 from YAML. Ranges are checked in ``__post_init__``, so an invalid configuration cannot
-be built at all; the error is one ConfigError naming the dotted key (:func:`require`, which
-``LoopConfig`` uses too).
+be built at all; the error is one ConfigError naming the dotted key
+(:func:`vio.configtools.require`, the validation helper of every config).
 """
 
 from __future__ import annotations
 
 import enum
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
-from vio.errors import ConfigError
-
-
-def require(section: str, cfg: Any, names: tuple[str, ...], ok: Callable[[Any], bool], rule: str) -> None:
-    """Check fields of a config dataclass: ConfigError ``section.name: must be RULE, got VALUE`` for the
-    first of ``names`` whose value fails ``ok`` (the one validation style of the frontend's configs)."""
-    for name in names:
-        value = getattr(cfg, name)
-        if not ok(value):
-            raise ConfigError(f"{section}.{name}: must be {rule}, got {value!r}")
+from vio.configtools import require
 
 
 class Detector(enum.Enum):
@@ -62,9 +51,8 @@ class FrontendConfig:
         redetect_interval: see above [frames].
         max_track_age: a track older than this many frames is ended (its landmark gets a fresh id).
         klt_window_px: temporal KLT window side (odd).
-        klt_levels: pyramid levels above the base image (2 -> 3 images) of the temporal KLT and of the
-            stereo match of new tracks. Two suffice with the gyro + parallax-flow start; one lost
-            accuracy on the synthetic benchmark.
+        klt_levels: pyramid levels above the base image (2 -> 3 images) of the temporal KLT. Two suffice
+            with the gyro + parallax-flow start; one lost accuracy on the synthetic benchmark.
         klt_backward_levels: pyramid levels of the backward (forward-backward check) pass when a gyro
             prediction seeds it (it then starts about as close to its answer as the forward pass did).
         klt_flow_prediction: start the temporal KLT at the gyro rotation prediction plus the track's last
@@ -73,14 +61,16 @@ class FrontendConfig:
         fb_max_error_px: forward-backward (cur -> prev) round-trip error limit.
         stereo_window_px: KLT window side of the stereo match (odd; 11 left the real EuRoC matches
             less well row-aligned: 95th percentile |v_left - v_right| 1.0 px against 0.83 px).
-        stereo_tracked_levels: pyramid levels above the base image of the stereo match of tracks whose
-            disparity is known from an earlier match (the search starts near its answer); new tracks use
-            ``klt_levels``.
+        stereo_levels: pyramid levels above the base image of the stereo match of tracks without a
+            known disparity (and of the left-right check): the search starts at a guess anywhere in
+            the 2-160 px disparity range (two levels gave wrong matches in a rendered room).
+        stereo_tracked_levels: the same for tracks whose disparity is known from an earlier match (the
+            search starts near its answer).
         stereo_on_keyframes_only: match stereo on the frontend's keyframes only (the backend uses stereo
             at keyframes only); non-keyframes then carry NaN right pixels and PnP uses the last
-            keyframe's stereo points. The backend's own keyframes: its time-gap backstop
-            (``backend.max_keyframe_gap_s``, not shorter than ``kf_max_gap_s``) is measured from a
-            keyframe at least as recent, so it does not fire between frontend keyframes; its
+            keyframe's stereo points. The backend's own keyframes: its time-gap backstop (this
+            ``kf_max_gap_s``, handed over by the pipeline) is measured from a keyframe at least as
+            recent, so it does not fire between frontend keyframes; its
             initialisation frame may lack stereo, and its landmarks then start at the next keyframes
             (no accuracy loss measured on the benchmarks).
         stereo_skip_after_failures: on non-keyframes, a track whose last this many stereo matches failed
@@ -102,14 +92,17 @@ class FrontendConfig:
         ransac_max_iterations: RANSAC iteration cap.
         kf_min_parallax_px: keyframe when the median rotation-compensated parallax since the last keyframe exceeds this.
         kf_min_tracked_fraction: keyframe when fewer than this fraction of the last keyframe's tracks survive.
-        kf_max_gap_s: keyframe when this long has passed since the last keyframe (the keyframe time gap;
-            ``backend.max_keyframe_gap_s`` is only the backend's backstop and should not be shorter).
+        kf_max_gap_s: keyframe when this long has passed since the last keyframe: the one home of the keyframe
+            time gap (the pipeline hands it to the backend, which also bounds its IMU-only propagation by it).
         kf_min_gap_frames: frames between keyframes at least (parallax/fraction rules only; the first frame and
             tracking trouble always make a keyframe).
         min_tracks_ok: fewer tracks -> status FEW_FEATURES (and a keyframe).
         min_tracks_lost: fewer tracks -> status LOST.
         gain_compensation: before KLT, map the right image (stereo) and the previous image
             (temporal) onto the grey-level mean and std of the current left image.
+        exposure_jump_ratio: a left image whose mean brightness differs from the previous one's by more than
+            this factor (either way) is reported as an exposure or lighting change, with its time (a warning,
+            at most one a second).
         gain_min_change: skip that map when it would move no grey level by this much or more [grey levels]
             (0: always apply it).
         fast_remap: convert the rectification maps to fixed point CV_16SC2 (1/32 px steps; measured slower than
@@ -131,6 +124,7 @@ class FrontendConfig:
     klt_levels: int = 2
     klt_backward_levels: int = 0
     klt_flow_prediction: bool = True
+    stereo_levels: int = 3
     stereo_tracked_levels: int = 1
     klt_max_iterations: int = 10
     klt_epsilon: float = 0.03
@@ -157,6 +151,7 @@ class FrontendConfig:
     min_tracks_lost: int = 10
     gain_compensation: bool = True
     gain_min_change: float = 1.0
+    exposure_jump_ratio: float = 1.25
     fast_remap: bool = False
 
     def __post_init__(self) -> None:
@@ -169,11 +164,13 @@ class FrontendConfig:
                           "stereo_lr_max_error_px", "stereo_prior_tolerance_px", "ransac_threshold_px",
                           "klt_epsilon", "kf_max_gap_s"), lambda v: v > 0, "> 0")
         require(s, self, ("klt_window_px", "stereo_window_px"), lambda v: v % 2 == 1 and v >= 3, "odd and >= 3")
-        require(s, self, ("klt_levels", "klt_backward_levels", "stereo_tracked_levels", "gain_min_change",
+        require(s, self, ("klt_levels", "klt_backward_levels", "stereo_levels", "stereo_tracked_levels",
+                          "gain_min_change",
                           "border_px", "kf_min_gap_frames",
                           "stereo_skip_after_failures"), lambda v: v >= 0, ">= 0")
         require(s, self, ("redetect_fraction", "kf_min_tracked_fraction", "ransac_confidence"),
                 lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+        require(s, self, ("exposure_jump_ratio",), lambda v: v > 1.0, "> 1")
         require(s, self, ("max_depth_m",), lambda v: v > self.min_depth_m, f"> min_depth_m ({self.min_depth_m})")
         require(s, self, ("min_tracks_lost",), lambda v: v <= self.min_tracks_ok,
                 f"<= min_tracks_ok ({self.min_tracks_ok})")

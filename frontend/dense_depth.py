@@ -56,8 +56,8 @@ class StereoDepthConfig:
     flip_max_diff_px: float = 1.0
     border_px: int = 4
 
-    def validated(self) -> "StereoDepthConfig":
-        """Return self after range checks (ConfigError naming the key otherwise)."""
+    def __post_init__(self) -> None:
+        # Range checks when the dataclass is built, like every other config (ConfigError naming the key).
         if not self.min_depth_m > 0:
             raise ConfigError(f"dense.stereo.min_depth_m: must be > 0, got {self.min_depth_m}")
         if not self.max_depth_m > self.min_depth_m:
@@ -71,7 +71,6 @@ class StereoDepthConfig:
                 raise ConfigError(f"dense.stereo.{name}: must be >= 0, got {getattr(self, name)}")
         if self.p2 <= self.p1:
             raise ConfigError(f"dense.stereo.p2: must exceed p1 ({self.p1}), got {self.p2}")
-        return self
 
 
 class StereoDepth:
@@ -80,7 +79,6 @@ class StereoDepth:
     def __init__(self, camera: RectifiedStereoCamera, cfg: StereoDepthConfig = StereoDepthConfig()) -> None:
         import cv2
 
-        cfg.validated()
         self.camera = camera
         self.cfg = cfg
         fb = camera.fx * camera.baseline_m

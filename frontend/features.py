@@ -78,8 +78,8 @@ def detect_features(image: np.ndarray, existing_uv: np.ndarray, cfg: FrontendCon
         r, c = divmod(int(cell), cols)
         mask[r * h // rows:(r + 1) * h // rows, c * w // cols:(c + 1) * w // cols] = 0
     radius = int(round(cfg.min_distance_px))
-    for u, v in existing_uv:
-        cv2.circle(mask, (int(round(u)), int(round(v))), radius, 0, -1)
+    for u, v in np.rint(existing_uv).astype(np.int64).tolist():  # rint rounds half to even, as round()
+        cv2.circle(mask, (u, v), radius, 0, -1)
 
     max_corners = 3 * need + 20
     if cfg.detector is Detector.FAST:

@@ -60,7 +60,7 @@ class KeyframeSelector:
         self._frames_since = 0
 
     def decide(self, t_ns: int, track_ids: np.ndarray, uv: np.ndarray, R_cur_prev: np.ndarray | None,
-               few_tracks: bool) -> KeyframeDecision:
+               few_tracks: bool, can_be_keyframe: bool = True) -> KeyframeDecision:
         """Decide for the current frame and, if it is a keyframe, make it the reference.
 
         Args:
@@ -95,6 +95,8 @@ class KeyframeSelector:
                 reason = KeyframeReason.TRACKED_FRACTION
             else:
                 reason = KeyframeReason.NONE
+        if not can_be_keyframe:
+            reason = KeyframeReason.NONE
         if reason is not KeyframeReason.NONE:
             self._kf_ids = np.asarray(track_ids, np.int64).copy()
             self._kf_uv = np.asarray(uv, np.float64).copy()

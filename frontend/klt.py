@@ -3,21 +3,18 @@
 OpenCV's Python binding does not accept precomputed pyramids (``buildOpticalFlowPyramid``
 output) in ``calcOpticalFlowPyrLK`` (OpenCV 5.1: "prevImg is not a numerical tuple"), so every
 call builds its own from the images; the tracker therefore keeps the number of calls and of
-pyramid levels small. Both passes run on the *raw* (distorted) images: rectifying whole images
-cost more than mapping the tracked points (:class:`~vio.frontend.rectify.Rectifier`).
+pyramid levels small. The temporal pass runs on the *raw* (distorted) images (rectifying a
+whole image per frame cost more than mapping the tracked points, see
+:class:`~vio.frontend.rectify.Rectifier`); the stereo match runs on rectified images.
 """
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from vio.frontend.config import FrontendConfig
 
-if TYPE_CHECKING:
-    from vio.frontend.rectify import Rectifier
 
 Image = np.ndarray  # (H, W) uint8
 
@@ -98,26 +95,27 @@ def track_temporal(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_gues
     return uv_cur, ok
 
 
-def match_stereo(img_left: Image, img_right: Image, uv_left: np.ndarray, uv_left_raw: np.ndarray,
-                 disparity_guess: np.ndarray, disparity_range: tuple[float, float], cfg: FrontendConfig,
-                 rectifier: "Rectifier", prior_known: np.ndarray | None = None) -> np.ndarray:
-    """Find left points in the right image: KLT between the *raw* images, checks in rectified pixels.
+def match_stereo(img_left: Image, img_right: Image, uv_left: np.ndarray, disparity_guess: np.ndarray,
+                 disparity_range: tuple[float, float], cfg: FrontendConfig, size_wh: tuple[int, int],
+                 prior_known: np.ndarray | None = None) -> np.ndarray:
+    """Find left points in the rectified right image (rectified images: KLT between the raw images
+    measured disparities about twice as far off on a rendered room, the two raw cameras' differing
+    distortion and intrinsics warping the two patches differently).
 
     Args:
-        img_left, img_right: raw (distorted) (H, W) uint8 left and right images.
-        uv_left: (N, 2) rectified left positions [px].
-        uv_left_raw: (N, 2) the same positions in the raw left image [px].
-        disparity_guess: (N,) initial disparity guesses [px] (the search starts at the raw
-            right pixel of the rectified ``(u - d, v)``, the same rectified row).
+        img_left, img_right: rectified (H, W) uint8 left and right images.
+        uv_left: (N, 2) float32 left positions [px].
+        disparity_guess: (N,) initial disparity guesses [px] (the search starts at
+            ``(u - d, v)``, the same row).
         disparity_range: (min, max) accepted disparity [px]
             (``RectifiedStereoCamera.disparity_range`` of the frontend's depth range).
-        cfg: frontend parameters (``stereo_max_dv_px``, the left-right check, the pyramid levels).
-        rectifier: maps pixels between the raw and the rectified images.
+        cfg: frontend parameters (``stereo_max_dv_px``, the left-right check).
+        size_wh: (width, height) [px].
         prior_known: optional (N,) bool, the guess is a previously measured disparity: such points
             are searched on ``stereo_tracked_levels`` pyramid levels, and a match that lands within
             ``stereo_prior_tolerance_px`` of it skips the right -> left check.
     Returns:
-        (N, 2) rectified right positions [px], NaN where no match passed the epipolar
+        (N, 2) right positions [px], NaN where no match passed the epipolar
         (|dv| < stereo_max_dv_px), disparity and optional right -> left checks.
         The window is ``cfg.stereo_window_px``.
     """
@@ -125,32 +123,29 @@ def match_stereo(img_left: Image, img_right: Image, uv_left: np.ndarray, uv_left
     out = np.full((n, 2), np.nan)
     if n == 0:
         return out
-    uv_left = np.asarray(uv_left, np.float64)
-    uv_left_raw = np.ascontiguousarray(uv_left_raw, dtype=np.float32)
-    d_guess = np.asarray(disparity_guess, np.float64)
-    start = uv_left.copy()
-    start[:, 0] -= d_guess
-    guess = rectifier.to_raw(start, 1)
+    uv_left = np.ascontiguousarray(uv_left, dtype=np.float32)
+    guess = uv_left.copy()
+    guess[:, 0] -= np.asarray(disparity_guess, np.float32)
     win = cfg.stereo_window_px
     known = np.zeros(n, bool) if prior_known is None else np.asarray(prior_known, bool)
-    raw_right, ok = np.zeros((n, 2), np.float32), np.zeros(n, bool)
+    uv_right, ok = np.zeros((n, 2), np.float32), np.zeros(n, bool)
     # a known disparity starts the search close to its answer: fewer pyramid levels do
-    for sel, levels in ((known, cfg.stereo_tracked_levels), (~known, cfg.klt_levels)):
+    for sel, levels in ((known, cfg.stereo_tracked_levels), (~known, cfg.stereo_levels)):
         if sel.any():
-            raw_right[sel], ok[sel] = _lk(img_left, img_right, uv_left_raw[sel], guess[sel], cfg, win, levels)
-    size_wh = (img_left.shape[1], img_left.shape[0])
-    uv_right = rectifier.to_rect(raw_right, 1)
+            uv_right[sel], ok[sel] = _lk(img_left, img_right, uv_left[sel], guess[sel], cfg, win, levels)
     d = uv_left[:, 0] - uv_right[:, 0]
-    ok &= inside(raw_right, *size_wh) & inside(uv_right, *size_wh)
     ok &= (np.abs(uv_left[:, 1] - uv_right[:, 1]) < cfg.stereo_max_dv_px)
-    ok &= (d >= disparity_range[0]) & (d <= disparity_range[1])
-    check = ok & ~(known & (np.abs(d - d_guess) < cfg.stereo_prior_tolerance_px))
+    ok &= (d >= disparity_range[0]) & (d <= disparity_range[1]) & inside(uv_right, *size_wh)
+    check = ok.copy()
+    if prior_known is not None:
+        same = np.abs(d - np.asarray(disparity_guess)) < cfg.stereo_prior_tolerance_px
+        check &= ~(np.asarray(prior_known, bool) & same)
     if cfg.stereo_lr_check and check.any():
         idx = np.flatnonzero(check)
-        back_start = uv_right[idx].copy()  # mirrored guess: the same disparity back
-        back_start[:, 0] += d_guess[idx]
-        back, ok_back = _lk(img_right, img_left, raw_right[idx], rectifier.to_raw(back_start, 0), cfg, win)
-        err = np.linalg.norm(back - uv_left_raw[idx], axis=1)
+        start = uv_right[idx].copy()  # mirrored guess: the same disparity back
+        start[:, 0] += np.asarray(disparity_guess, np.float32)[idx]
+        back, ok_back = _lk(img_right, img_left, uv_right[idx], start, cfg, win, cfg.stereo_levels)
+        err = np.linalg.norm(back - uv_left[idx], axis=1)
         ok[idx] = ok_back & (err < cfg.stereo_lr_max_error_px)
     out[ok] = uv_right[ok]
     return out

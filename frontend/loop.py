@@ -45,7 +45,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vio.frontend.config import require
+from vio.configtools import require
 from vio.frontend.orbdesc import describe, extra_corners, make_descriptor
 from vio.frontend.placedb import Database, InvertedIndex, KeyframeFeatures, l1_score
 from vio.frontend.vocabulary import DEFAULT_PATH, Vocabulary
@@ -177,6 +177,7 @@ class LoopDetector:
         self._pending: list[KeyframeFeatures] = []  # not yet old enough to be candidates
         self._prev: KeyframeFeatures | None = None
         self._seed = seed
+        self._lift_before_ns: int | None = None
         self.ms_extract: list[float] = []
         self.ms_query: list[float] = []
         self.ms_total: list[float] = []
@@ -241,13 +242,13 @@ class LoopDetector:
         return KeyframeFeatures(kf, int(t_ns), uv.astype(np.float32), desc, p, words, weights)
 
     # ------------------------------------------------------------------ main step
-    def process(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations,
-                lift_gap_before_ns: int | None = None) -> LoopResult:
-        """Add keyframe ``kf`` (rectified left image + its frontend observations) and look for a loop.
+    def lift_gap(self, before_ns: int) -> None:
+        """Keyframes at or before ``before_ns`` [ns] are candidates from the next query on, whatever their
+        age (``min_gap_s``): after a tracking loss the keyframes from before it are where the run relocalises."""
+        self._lift_before_ns = max(self._lift_before_ns or 0, int(before_ns))
 
-        ``lift_gap_before_ns``: keyframes at or before this time [ns] are candidates now, whatever
-        their age (after a tracking loss the keyframes from before it are where the run relocalises).
-        """
+    def process(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations) -> LoopResult:
+        """Add keyframe ``kf`` (rectified left image + its frontend observations) and look for a loop."""
         tic, cpu = time.perf_counter(), time.thread_time()
         cfg = self.cfg
         f = self.features(kf, t_ns, left, obs)
@@ -255,8 +256,8 @@ class LoopDetector:
         self.ms_extract.append((t_feat - tic) * 1e3)
         # keyframes old enough (or from before a loss) become candidates
         old_ns = f.t_ns - int(cfg.min_gap_s * 1e9)
-        if lift_gap_before_ns is not None:
-            old_ns = max(old_ns, int(lift_gap_before_ns))
+        if self._lift_before_ns is not None:
+            old_ns = max(old_ns, self._lift_before_ns)
         while self._pending and self._pending[0].t_ns <= old_ns:
             old = self._pending.pop(0)
             self._own.index.add(old.kf, old.words, old.weights)

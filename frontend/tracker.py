@@ -1,20 +1,21 @@
 """The stereo KLT tracker: raw stereo frames in, :class:`FrameObservations` out.
 
-KLT runs on the *raw* (distorted) images; each track keeps its raw pixel (what KLT follows)
-and its rectified pixel (what every check and the output use), mapped point by point
-(:class:`~vio.frontend.rectify.Rectifier`), which costs far less than rectifying two whole
-images per frame. Only the left image is rectified, and only on frames that need it:
-re-detection (corners are found in the rectified image) and keyframes (loop closure
-describes it; it travels in ``FrameObservations.image_left``).
+The temporal KLT runs on the *raw* (distorted) left images; each track keeps its raw pixel
+(what KLT follows) and its rectified pixel (what every check and the output use), mapped point
+by point (:class:`~vio.frontend.rectify.Rectifier`), which costs far less than rectifying
+whole images every frame. Images are rectified only on the frames that need them:
+re-detection (corners are found in the rectified left image), stereo frames (both images: the
+match runs on rectified images) and keyframes (loop closure describes the left one; it
+travels in ``FrameObservations.image_left``).
 
 Per frame: KLT previous -> current raw left image, started at the gyro rotation prediction
 ``K R_cur_prev K^-1 uv_prev`` plus the track's last parallax flow, with a forward-backward
 check -> geometric RANSAC (:class:`OutlierRejection`; PnP against the stereo points of the
 last stereo frame) -> end tracks older than ``max_track_age`` -> re-detect in under-filled
-grid cells -> keyframe decision -> KLT left -> right stereo match (start on the same
-rectified row at the last disparity; epipolar, disparity and left-right checks in rectified
-pixels), on every frame, or on keyframes only with ``stereo_on_keyframes_only``
-(non-keyframes then carry NaN right pixels). Every pixel in the output is in the
+grid cells -> keyframe decision -> KLT left -> right stereo match (same-row start at the last
+disparity, epipolar, disparity and left-right checks), on keyframes only with
+``stereo_on_keyframes_only`` (the default; non-keyframes then carry NaN right pixels) or on
+every frame. Every pixel in the output is in the
 *rectified* images.
 
 Track history stays here; the backend sees only the per-frame batch.
@@ -39,6 +40,7 @@ from vio.frontend.outliers import (apply_homography, check_with_pose, reject_fun
 from vio.frontend.rectify import Rectifier
 from vio.frontend.tracks import Tracks
 from vio.stats import summarize
+from vio.warnings import warn
 from vio.types import (FrameObservations, RectifiedStereoCamera, StereoFrame, StereoRectification, StereoRig,
                        TrackingStatus)
 
@@ -70,6 +72,8 @@ class StereoTracker:
         self._count_after_detect = 0
         # state of the previous frame
         self._img_prev: np.ndarray | None = None  # raw left image
+        self._brightness_prev: float | None = None  # mean grey level of the previous left image
+        self._exposure_warned_ns: int | None = None
         self._left_rect: np.ndarray | None = None  # rectified left image of the current frame, when made
         self._tracks = Tracks.empty()
         self._T_prev_ref: np.ndarray | None = None  # previous camera <- reference camera (last stereo frame)
@@ -111,16 +115,19 @@ class StereoTracker:
                 2-point RANSAC.
         Returns:
             FrameObservations in rectified pixels; ``image_left`` is the rectified left image on the
-            frames that needed it (keyframes, re-detection), else None (see :meth:`rectify_left`).
+            frames that needed it (keyframes, stereo, re-detection), else None (see :meth:`rectify_left`).
         """
         cfg = self.cfg
         laps = _Laps()
-        if frame.right.shape != frame.left.shape:
+        mono = frame.right is None  # a left image without its right partner: tracked on the left only
+        if not mono and frame.right.shape != frame.left.shape:
             raise VioError(f"frontend: left {frame.left.shape} and right {frame.right.shape} images differ in size")
         left = self._rectifier.check(frame.left)
-        self._rectifier.check(frame.right)
+        if not mono:
+            self._rectifier.check(frame.right)
         self._left_rect = None
         stats_left = mean_std(left) if cfg.gain_compensation else None
+        self._check_exposure(frame.t_ns, stats_left[0] if stats_left is not None else mean_std(left)[0])
         R_cur_prev = self._camera_rotation(R_Bprev_Bcur)
         laps.lap("remap")
 
@@ -132,14 +139,15 @@ class StereoTracker:
         laps.lap("detect")
         status = self._status(len(self._tracks))
         decision = self._keyframes.decide(frame.t_ns, self._tracks.ids, self._tracks.uv,
-                                          R_est if R_est is not None else R_cur_prev, status is not TrackingStatus.OK)
+                                          R_est if R_est is not None else R_cur_prev, status is not TrackingStatus.OK,
+                                          can_be_keyframe=not mono)
         self.last_decision = decision
         if decision.is_keyframe and self._left_rect is None:  # loop closure describes keyframes
             self._left_rect = laps.timed("remap", lambda: self.rectify_left(frame.left))
         laps.lap("keyframe")
         uv_right = np.full((len(self._tracks), 2), np.nan)
-        if decision.is_keyframe or not cfg.stereo_on_keyframes_only:
-            uv_right = self._match_stereo(frame.right, left, decision.is_keyframe, stats_left)
+        if not mono and (decision.is_keyframe or not cfg.stereo_on_keyframes_only):
+            uv_right = self._match_stereo(frame, decision.is_keyframe, stats_left, laps)
         laps.lap("stereo")
         self._img_prev = left
 
@@ -151,6 +159,21 @@ class StereoTracker:
             uv_right=uv_right, is_keyframe=decision.is_keyframe, status=status,
             R_Cprev_Ccur=None if R_est is None else R_est.T.copy(), image_left=self._left_rect,
         )
+
+    def _check_exposure(self, t_ns: int, brightness: float) -> None:
+        """Warn (with the frame time, at most once a second) when the image brightness jumps between frames:
+        an exposure change, a light switched or the lens covered costs tracks, and the run should say where."""
+        prev, self._brightness_prev = self._brightness_prev, brightness
+        if prev is None:
+            return
+        ratio = (brightness + 1.0) / (prev + 1.0)  # +1 grey level: a black frame is a jump, not a division by 0
+        if max(ratio, 1.0 / ratio) <= self.cfg.exposure_jump_ratio:
+            return
+        if self._exposure_warned_ns is not None and t_ns - self._exposure_warned_ns < 1_000_000_000:
+            return
+        self._exposure_warned_ns = int(t_ns)
+        warn(f"frontend: image brightness changed x{ratio:.2f} (mean grey {prev:.0f} -> {brightness:.0f}) at "
+             f"{int(t_ns)} ns: exposure or lighting change, tracking may suffer there", t_ns=int(t_ns))
 
     def rectify_left(self, image: np.ndarray) -> np.ndarray:
         """The rectified (H, W) uint8 left image of a raw left image (what loop closure describes)."""
@@ -235,14 +258,18 @@ class StereoTracker:
             return TrackingStatus.FEW_FEATURES
         return TrackingStatus.OK
 
-    def _match_stereo(self, right_raw: np.ndarray, left_raw: np.ndarray, is_keyframe: bool,
-                      stats_left: tuple[float, float] | None) -> np.ndarray:
-        """Left -> right KLT of the tracks in the raw images; this frame becomes the PnP reference.
+    def _match_stereo(self, frame: StereoFrame, is_keyframe: bool, stats_left: tuple[float, float] | None,
+                      laps: "_Laps") -> np.ndarray:
+        """Left -> right KLT of the tracks in the rectified images; this frame becomes the PnP reference.
 
-        Returns (N, 2) rectified right pixels [px], NaN where unmatched or not attempted.
+        Returns (N, 2) rectified right pixels [px], NaN where unmatched or not attempted. The images'
+        rectification is clocked as ``remap``.
         """
         cfg = self.cfg
         tracks = self._tracks
+        if self._left_rect is None:
+            self._left_rect = laps.timed("remap", lambda: self.rectify_left(frame.left))
+        right = laps.timed("remap", lambda: self._rectifier.remap(frame.right, 1))
         known = np.isfinite(tracks.disp)
         # new features start at the median disparity of the matched ones, else at the geometric-mean depth
         fallback = float(np.median(tracks.disp[known])) if known.any() else self._disp_nominal
@@ -251,11 +278,11 @@ class StereoTracker:
         # them every stereo_retry_interval frames
         attempt = ((tracks.stereo_fail < cfg.stereo_skip_after_failures)
                    | (tracks.stereo_fail % cfg.stereo_retry_interval == 0) | is_keyframe)
-        right = right_raw if stats_left is None else match_brightness(right_raw, stats_left, cfg.gain_min_change)
+        if stats_left is not None:  # the rectified image's statistics, not the raw one's
+            right = match_brightness(right, mean_std(self._left_rect), cfg.gain_min_change)
         uv_right = np.full((len(tracks), 2), np.nan)
-        uv_right[attempt] = match_stereo(left_raw, right, tracks.uv[attempt], tracks.uv_raw[attempt],
-                                         guess_d[attempt], self._disp_range, cfg, self._rectifier,
-                                         prior_known=known[attempt])
+        uv_right[attempt] = match_stereo(self._left_rect, right, tracks.uv[attempt], guess_d[attempt],
+                                         self._disp_range, cfg, self._size, prior_known=known[attempt])
         matched = np.isfinite(uv_right[:, 0])
         tracks.stereo_fail = np.where(matched, 0, tracks.stereo_fail + 1)
         tracks.disp = np.where(matched, tracks.uv[:, 0] - uv_right[:, 0], tracks.disp)

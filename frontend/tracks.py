@@ -20,7 +20,7 @@ class Tracks:
         p_ref: (N, 3) float64 stereo point in the reference (last stereo) rectified left camera [m],
             NaN where none.
         stereo_fail: (N,) int64 consecutive frames without a stereo match.
-        flow: (N, 2) float32 last frame's image motion not explained by the gyro rotation [px]
+        flow: (N, 2) float64 last frame's image motion not explained by the gyro rotation [px]
             (translation parallax; zero for new tracks), which seeds the next KLT.
     """
 
@@ -36,9 +36,9 @@ class Tracks:
     @classmethod
     def empty(cls) -> "Tracks":
         """No tracks."""
-        return cls(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2), np.float32), np.zeros(0, np.int64),
-                   np.zeros(0),
-                   np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
+        return cls(ids=np.zeros(0, np.int64), uv=np.zeros((0, 2)), uv_raw=np.zeros((0, 2), np.float32),
+                   age=np.zeros(0, np.int64), disp=np.zeros(0), p_ref=np.zeros((0, 3)),
+                   stereo_fail=np.zeros(0, np.int64), flow=np.zeros((0, 2)))
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -59,7 +59,7 @@ class Tracks:
             disp=np.concatenate([self.disp, np.full(m, np.nan)]),
             p_ref=np.concatenate([self.p_ref, np.full((m, 3), np.nan)]),
             stereo_fail=np.concatenate([self.stereo_fail, np.zeros(m, np.int64)]),
-            flow=np.concatenate([self.flow, np.zeros((m, 2), np.float32)]),
+            flow=np.concatenate([self.flow, np.zeros((m, 2))]),
         )
 
 

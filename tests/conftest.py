@@ -93,3 +93,14 @@ def synth_short_run(synth_short: Path, tmp_path_factory: pytest.TempPathFactory)
     out = tmp_path_factory.mktemp("synth_short_run") / "run"
     assert main(["-q", "run", str(synth_short), "--out", str(out)]) == 0
     return out
+
+
+RENDERING_FIXTURES = {"synth_short", "synth_short_run"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Tests that need a rendered sequence and a pipeline run are ``slow`` (CI runs them; ``-m 'not slow'``
+    leaves a fast set for iterating)."""
+    for item in items:
+        if RENDERING_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

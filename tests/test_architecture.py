@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 STDLIB = set(sys.stdlib_module_names) | {"__future__"}
 
 KERNEL = {"vio.types", "vio.errors", "vio.configtools", "vio.fsutil", "vio.warnings", "vio.trajectory", "vio.geometry",
-          "vio.stats", "vio.camera", "vio.health"}
+          "vio.stats", "vio.camera", "vio.checks", "vio.health"}
 
 # Optional extras: never imported at module level anywhere in the product, so the core install works without them.
 OPTIONAL = ("rosbags", "mcap", "rerun", "ray", "open3d", "torch", "cupy", "skimage")
@@ -38,7 +38,11 @@ RULES: dict[str, tuple[str, set[str], tuple[str, ...]]] = {
 
 # Modules allowed past MAX_LINES, each with its reason (the README's architecture table repeats it).
 MAX_LINES = 450
-LONG_MODULES: dict[str, str] = {}
+LONG_MODULES: dict[str, str] = {
+    "datasets/scene.py": "the synthetic room's exact ray tracer in one place",
+    "datasets/synthetic.py": "the whole generator of one sequence, read top to bottom as one recipe",
+    "datasets/euroc.py": "the reader of one folder (its stream checks and image files are modules of their own)",
+}
 
 
 def _imports(path: Path, *, top_level_only: bool = False) -> list[tuple[int, str]]:

@@ -44,7 +44,7 @@ def test_a_moving_start_recovers_gravity_velocity_and_then_every_pose_noise_free
     assert st.moving and i0 == 20  # 6 keyframes, one every 4 frames
     assert z_err < 0.02 and v_err < 1e-3
     tr = sm.trajectory()
-    assert tr.t_ns[0] == sc.frame_t_ns[i0]
+    assert tr.t_ns[0] == sc.frame_t_ns[0]  # the frames before the initialisation are posed by stereo odometry
     dp, ang = pose_errors(tr.t_ns, tr.matrices(), sc)
     assert dp.max() < 2e-4 and ang.max() < 0.01
 

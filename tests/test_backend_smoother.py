@@ -210,8 +210,8 @@ def test_the_window_stays_bounded_on_a_long_run():
     """40 s: states in the smoother and the update time must not grow with the run length.
 
     This also exercises the fixed-lag smoother's marginalisation of landmarks and
-    poses in non-leaf cliques (gtsam#1638/#1890) and of landmarks whose factors
-    were removed (gtsam#1679) on every keyframe, without a reset.
+    poses in non-leaf cliques and of landmarks whose factors were removed on every
+    keyframe, without a reset.
     """
     sc = make_scenario(seconds=40.0, seed=5, **NOISY)
     sm = Smoother(sc.camera, EUROC_NOISE, BackendConfig(lag_s=1.5))

@@ -1,8 +1,8 @@
 """Regression tests for the fixed-lag window (gtsam.IncrementalFixedLagSmoother) as the backend uses it.
 
-Known upstream problems: marginalising keys that sit in non-leaf cliques
-(gtsam#1638, fixed by #1890), keys left without factors after factor removal
-(gtsam#1679, #2479), map::at after the lag is exceeded (#2567). The backend's
+Failure modes of GTSAM's fixed-lag smoother that these tests guard against: marginalising keys
+that sit in non-leaf cliques of the Bayes tree, keys left without factors after factor removal,
+and a lookup of a key that already left the lag window. The backend's
 pattern: X/V/B chains, landmarks that stay while observed, factor removal of
 rejected landmarks with a weak prior put in their place.
 """
@@ -34,7 +34,7 @@ def _chain_step(k: int, rng: np.random.Generator, graph, values):
                                               gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
     # a cross term so X, V and B share cliques like a CombinedImuFactor makes them
     graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
-    if k % 3 == 0:  # unary "sensor" measurements, as in gtsam#1638
+    if k % 3 == 0:  # unary "sensor" measurements put poses in non-leaf cliques
         graph.add(gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Isotropic.Sigma(6, 0.5)))
     values.insert(X(k), pose.compose(gtsam.Pose3(gtsam.Rot3(), rng.normal(0, 0.01, 3))))
     values.insert(V(k), np.zeros(3))

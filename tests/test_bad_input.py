@@ -437,10 +437,16 @@ def _warn_cases() -> dict[str, tuple[Callable[[Path], None], str, Callable[..., 
         assert len(seq) == len(clean) and seq.cam_stats[0].duplicates == 1
 
     def check_unpaired(seq, clean) -> None:
-        assert len(seq) == len(clean) - 2
+        # the first left image has no partner before the stereo stream starts: dropped; the one inside the
+        # stream stays a frame, tracked on the left image (no right image)
+        assert len(seq) == len(clean) - 1
         assert len(seq.unpaired_t_ns[0]) == 2 and len(seq.unpaired_t_ns[1]) == 0
+        left_only = [i for i in range(len(seq)) if seq.cam_files[1][i] is None]
+        assert [int(seq.frame_t_ns[i]) for i in left_only] == [int(clean.frame_t_ns[5])]
+        assert seq.frame(left_only[0]).right is None
         for i in range(len(seq)):  # paired by timestamp, not by row: right image has the same stamp
-            assert seq.image_path(1, i).stem == str(seq.frame_t_ns[i]) == seq.image_path(0, i).stem
+            if i not in left_only:
+                assert seq.image_path(1, i).stem == str(seq.frame_t_ns[i]) == seq.image_path(0, i).stem
 
     def check_renamed(seq, clean) -> None:
         assert seq.image_path(0, 2).name == "frame_0002.png"

@@ -16,6 +16,8 @@ from vio.datasets.rosmsg import build, header, open_bag_writer
 from vio.datasets.trajectory_io import read_tum
 from vio.errors import DatasetError
 
+pytestmark = pytest.mark.slow  # renders sequences and runs the pipeline (CI runs it; -m "not slow" skips)
+
 pytest.importorskip("rosbags")
 
 SECONDS = 3.5
@@ -35,8 +37,9 @@ def folder_run(asl: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _kalibr_files(asl: Path, where: Path) -> tuple[Path, Path]:
-    """A Kalibr camchain-imucam.yaml and imu.yaml holding the folder's calibration."""
+def _kalibr_files(asl: Path, where: Path, shift_s: float = 0.0025) -> tuple[Path, Path]:
+    """A Kalibr camchain-imucam.yaml and imu.yaml holding the folder's calibration (``timeshift_cam_imu``
+    ``shift_s``)."""
     seq = open_euroc(asl)
     blocks = []
     for k, cam in enumerate((seq.rig.left, seq.rig.right)):
@@ -46,7 +49,7 @@ def _kalibr_files(asl: Path, where: Path) -> tuple[Path, Path]:
             f"cam{k}:\n  T_cam_imu:\n{rows}\n  camera_model: pinhole\n"
             f"  distortion_coeffs: [{', '.join(repr(d) for d in cam.distortion)}]\n"
             f"  distortion_model: radtan\n  intrinsics: [{cam.fx!r}, {cam.fy!r}, {cam.cx!r}, {cam.cy!r}]\n"
-            f"  resolution: [{cam.width}, {cam.height}]\n  rostopic: /cam{k}/image_raw\n  timeshift_cam_imu: 0.0025\n")
+            f"  resolution: [{cam.width}, {cam.height}]\n  rostopic: /cam{k}/image_raw\n  timeshift_cam_imu: {shift_s!r}\n")
     camchain = where / "camchain-imucam.yaml"
     camchain.write_text("".join(blocks))
     n = seq.imu_noise
@@ -67,7 +70,7 @@ def test_a_converted_bag_runs_to_the_folders_trajectory(asl: Path, folder_run: P
     if calib == "asl":
         extra = ["--calib", str(asl)]
     elif calib == "kalibr":
-        camchain, imu = _kalibr_files(asl, tmp_path)
+        camchain, imu = _kalibr_files(asl, tmp_path, shift_s=0.0)  # a Kalibr shift would start the offset elsewhere
         extra = ["--calib", str(camchain), "--imu-calib", str(imu)]
     out = tmp_path / "run"
     assert main(["-q", "run", str(bag), "--out", str(out), "--no-loop-closure", *extra]) == 0
@@ -126,6 +129,19 @@ def test_kalibr_time_shift_is_recorded_not_applied(asl: Path, tmp_path: Path) ->
     assert seq.timeshift_cam_imu_s == (0.0025, 0.0025)
     assert np.array_equal(seq.frame_t_ns, open_euroc(asl).frame_t_ns)
     assert any("NOT applied" in w for w in seq.warnings)
+
+
+def test_a_kalibr_time_shift_is_where_the_run_starts_its_offset_estimate(asl: Path, tmp_path: Path) -> None:
+    import yaml
+
+    bag = tmp_path / "seq.mcap"
+    assert main(["-q", "convert", str(asl), str(bag)]) == 0
+    camchain, imu = _kalibr_files(asl, tmp_path)
+    out = tmp_path / "run"
+    assert main(["-q", "run", str(bag), "--out", str(out), "--no-loop-closure", "--seconds", "1.5",
+                 "--calib", str(camchain), "--imu-calib", str(imu)]) == 0
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["backend"]["time_offset"]["initial_s"] == 0.0025
 
 
 # ----------------------------------------------------------------------------- topic detection

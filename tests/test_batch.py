@@ -18,6 +18,8 @@ from vio.batch.plan import dataset_identity, expand, load_plan
 from vio.cli import main
 from vio.errors import ConfigError
 
+pytestmark = pytest.mark.slow  # renders sequences and runs the pipeline (CI runs it; -m "not slow" skips)
+
 SECONDS = 3.0
 
 
@@ -75,6 +77,7 @@ seconds: 2.5
     ("sequences: [a]\ncompare: [x, y]", "compare: expected two variant names"),
     ("sequences: [a]\neval: {align: banana}", "eval: align: 'banana' is not one of"),
     ("sequences: [a\n", "not valid YAML"),
+    ("sequences: [a]\nconfig: nope.yaml", "nope.yaml: config file not found"),
 ])
 def test_bad_plans_fail_with_one_line_naming_the_file_and_key(tmp_path: Path, text: str, message: str) -> None:
     plan = _plan(tmp_path, text)

@@ -45,15 +45,18 @@ def test_a_two_node_cluster_survives_a_lost_worker_and_matches_the_local_pool(tm
     worker = cluster.add_node(num_cpus=1)
     cluster.wait_for_nodes()
     ray.init(address=cluster.address, logging_level="WARNING", log_to_driver=False)
+    head_id = cluster.head_node.node_id
     removed: list[str] = []
+    last_worker_result = [0.0]
 
     def remove_worker_while_busy(rec: dict) -> None:
         if removed:
             return
-        # both CPUs busy again: the worker node is running one of the remaining runs
-        deadline = time.monotonic() + 60
-        while ray.available_resources().get("CPU", 0) > 0 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        if rec["ray_node_id"] != head_id:
+            last_worker_result[0] = time.monotonic()
+            return
+        # a result from the head: the worker node is busy with a run (its first, or the next one it took)
+        time.sleep(max(0.0, 5.0 - (time.monotonic() - last_worker_result[0])))
         cluster.remove_node(worker)
         removed.append(rec["run_id"])
 
@@ -70,8 +73,9 @@ def test_a_two_node_cluster_survives_a_lost_worker_and_matches_the_local_pool(tm
     with open(out / "results.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [r["status"] for r in rows] == ["ok"] * 4 and len({r["run_id"] for r in rows}) == 4
-    # runs after the removal ran on the head node
-    assert {res.records[r]["ray_node_id"] for r in res.executed} - {worker.node_id}
+    # every run finished after the removal (the one lost with the worker included) ran on the head
+    after = res.executed[res.executed.index(removed[0]) + 1:]
+    assert after and {res.records[r]["ray_node_id"] for r in after} == {head_id}
     for rid in local.executed:
         a = (tmp_path / "local" / "out" / "runs" / rid / "trajectory.txt").read_bytes()
         b = (out / "runs" / rid / "trajectory.txt").read_bytes()

@@ -13,6 +13,8 @@ from vio.datasets.scene import Box, Scene
 from vio.datasets.scene_mesh import box_room_mesh
 from vio.types import CameraModel, RectifiedStereoCamera
 
+pytestmark = pytest.mark.slow  # renders sequences and runs the pipeline (CI runs it; -m "not slow" skips)
+
 pytest.importorskip("open3d")
 
 W, H, F, B = 752, 480, 436.0, 0.11  # a rectified EuRoC-like stereo camera
@@ -237,3 +239,18 @@ def test_bad_input_gives_one_line_and_exit_2(argv, needle, tiny_run: Path, tmp_p
     assert main(["-q", *args]) == 2
     err = capsys.readouterr().err.strip()
     assert needle in err and len(err.splitlines()) == 1
+
+
+def test_vio_run_dense_writes_the_dense_map_and_the_report_shows_its_occupancy_grid(synth_short: Path, tmp_path: Path) -> None:
+    from vio.cli import main
+
+    cfg = tmp_path / "coarse.yaml"
+    cfg.write_text("dense: {voxel_m: 0.1}\n")
+    out = tmp_path / "run"
+    assert main(["-q", "run", str(synth_short), "--out", str(out), "--seconds", "2.5", "--no-loop-closure",
+                 "--dense", "--config", str(cfg)]) == 0
+    stats = json.loads((out / "dense" / "dense.json").read_text())
+    assert stats["voxel_m"] == 0.1 and stats["keyframes_fused"] >= 2 and stats["mesh_vertices"] > 0
+    assert main(["-q", "eval", str(out)]) == 0
+    html = (out / "eval" / "report.html").read_text()
+    assert "Occupancy grid of the dense map" in html and (out / "eval" / "plots" / "occupancy.png").is_file()

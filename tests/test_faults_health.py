@@ -120,6 +120,8 @@ def test_a_degraded_run_exits_zero_and_says_so_on_stderr(synth_short: Path, tmp_
     assert "degraded" in err and "tracking lost" in err
     stats = json.loads((tmp_path / "run" / "stats.json").read_text())
     assert stats["health"]["status"] == "degraded"
+    jumps = [w for w in stats["warnings"] if "image brightness changed" in w["message"]]
+    assert jumps and abs(jumps[0]["t_s"] - 2.0) < 0.06  # named, with the time of the first dark frame
     assert main(["-q", "eval", str(tmp_path / "run"), "--no-plots"]) == 0
     assert json.loads((tmp_path / "run" / "eval" / "report.json").read_text())["run_events"]["lost"] >= 1
     lost = [ln for ln in (tmp_path / "run" / "frames.csv").read_text().splitlines()[1:] if ln.split(",")[2] == "lost"]
@@ -135,3 +137,21 @@ def test_a_run_whose_output_cannot_be_trusted_exits_non_zero_with_the_reason(
     assert code == 2 and len(err) == 1
     assert "cannot be trusted" in err[0] and "tracking lost in" in err[0] and "dead reckoning" in err[0]
     assert json.loads((tmp_path / "run" / "stats.json").read_text())["health"]["status"] == "untrusted"
+
+
+def test_left_images_without_a_right_partner_still_get_a_pose(synth_short: Path, tmp_path: Path) -> None:
+    from vio.datasets.euroc import open_euroc
+
+    data = inject(synth_short, tmp_path / "noright", [Fault(FaultKind.DROP_RIGHT, 1.5, None, 0.3)], seed=1)
+    seq = open_euroc(data)
+    left_only = [i for i in range(len(seq)) if seq.cam_files[1][i] is None]
+    assert left_only and seq.frame(left_only[0]).right is None  # the perturbation took
+    assert len(seq) == len(open_euroc(synth_short))  # no frame with a left image is lost
+    out = tmp_path / "run"
+    assert main(["-q", "run", str(data), "--out", str(out), "--no-loop-closure"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["frames_estimated"] == stats["frames"] == len(seq)
+    rows = [ln.split(",") for ln in (out / "frames.csv").read_text().splitlines()[1:]]
+    assert all(rows[i][4] == "0" and rows[i][5] == "0" for i in left_only)  # no stereo, never a keyframe
+    assert main(["-q", "eval", str(out), "--no-plots", "--align", "se3"]) == 0
+    assert json.loads((out / "eval" / "report.json").read_text())["ate"]["rmse"] < 0.02

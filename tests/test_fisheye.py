@@ -11,6 +11,7 @@ import pytest
 
 from vio.datasets.sensor_yaml import read_camera_yaml, write_camera_yaml
 from vio.datasets.tumvi import tumvi_rig
+from vio.errors import DatasetError
 from vio.frontend.rectify import Rectifier
 from vio.types import FISHEYE_RECTIFIED_HFOV_DEG, DistortionModel
 
@@ -189,3 +190,43 @@ def test_vio_run_on_the_synthetic_fisheye_sequence_is_accurate(fisheye_sequence:
     assert np.ptp(gt.p_W_X, axis=0).max() > 0.3  # it really moved
     res = evaluate(gt, est, EvalConfig(align=Alignment.SE3))
     assert res.ate_stats()["rmse"] < MAX_ATE_M
+
+
+def _kalibr_camera_block(cam) -> str:
+    T_cam_imu = np.linalg.inv(cam.T_B_C)
+    rows = "\n".join(f"  - [{', '.join(repr(float(v)) for v in r)}]" for r in T_cam_imu)
+    return (f"  camera_model: pinhole\n  distortion_coeffs: [{', '.join(map(repr, cam.distortion))}]\n"
+            f"  distortion_model: equidistant\n  intrinsics: [{cam.fx!r}, {cam.fy!r}, {cam.cx!r}, {cam.cy!r}]\n"
+            f"  resolution: [{cam.width}, {cam.height}]\n  T_cam_imu:\n{rows}\n")
+
+
+@pytest.mark.slow  # uses the rendered fisheye sequence
+def test_a_tumvi_download_without_sensor_yaml_reads_its_dso_kalibr_calibration(fisheye_sequence: Path,
+                                                                                 tmp_path: Path) -> None:
+    import os
+
+    from vio.datasets.euroc import open_euroc
+
+    src, root = fisheye_sequence / "mav0", tmp_path / "dataset-room_512_16"
+    for name in ("cam0", "cam1", "imu0", "mocap0"):
+        (root / "mav0" / name).mkdir(parents=True)
+        (root / "mav0" / name / "data.csv").write_bytes((src / name / "data.csv").read_bytes())
+        if name.startswith("cam"):
+            os.symlink(src / name / "data", root / "mav0" / name / "data")
+    (root / "dso").mkdir()
+    (root / "dso" / "camchain.yaml").write_text("cam0:\n" + _kalibr_camera_block(RIG.left)
+                                                + "cam1:\n" + _kalibr_camera_block(RIG.right))
+    (root / "dso" / "imu_config.yaml").write_text(
+        "rostopic: /imu0\nupdate_rate: 200.0\naccelerometer_noise_density: 0.0028\n"
+        "accelerometer_random_walk: 0.00086\ngyroscope_noise_density: 0.00016\ngyroscope_random_walk: 0.000022\n")
+    seq = open_euroc(root)
+    assert any("dso" in w for w in seq.warnings)
+    for got, want in ((seq.rig.left, RIG.left), (seq.rig.right, RIG.right)):
+        assert got.distortion_model is DistortionModel.EQUIDISTANT and got.distortion == want.distortion
+        np.testing.assert_allclose(got.T_B_C, want.T_B_C, atol=1e-12)
+    assert seq.imu_noise.acc_noise_density == 0.0028 and seq.imu_noise.rate_hz == 200.0
+    assert seq.ground_truth_source == root / "mav0" / "mocap0" / "data.csv"
+    # without the dso folder the missing sensor.yaml is an error naming the file
+    (root / "dso" / "camchain.yaml").unlink()
+    with pytest.raises(DatasetError, match="sensor.yaml"):
+        open_euroc(root)

@@ -252,7 +252,8 @@ def test_pixels_map_between_raw_and_rectified_images_as_the_remap_tables_do(real
     rect = Rectifier(rig)
     uv = np.array([[10.0, 12.0], [700.0, 400.0], [376.0, 240.0], [5.0, 470.0]])
     for side, (mx, my) in enumerate((rect.rectification.map_left, rect.rectification.map_right)):
-        table = np.stack([mx[uv[:, 1].astype(int), uv[:, 0].astype(int)], my[uv[:, 1].astype(int), uv[:, 0].astype(int)]], 1)
+        row, col = uv[:, 1].astype(int), uv[:, 0].astype(int)
+        table = np.stack([mx[row, col], my[row, col]], axis=1)
         raw = rect.to_raw(uv, side)
         assert np.abs(raw - uv).max() > 5  # the distortion moved them
         assert np.allclose(raw, table, atol=1e-3)

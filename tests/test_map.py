@@ -27,6 +27,8 @@ from vio.maprun import MapOptions, NotLocalisedError
 from vio.runner import run_dataset
 from vio.types import RectifiedStereoCamera
 
+pytestmark = pytest.mark.slow  # renders sequences and runs the pipeline (CI runs it; -m "not slow" skips)
+
 SE3 = EvalConfig(align=Alignment.SE3, rpe=(), segments_m=())
 
 

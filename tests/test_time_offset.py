@@ -23,12 +23,12 @@ def _omega(t: np.ndarray) -> np.ndarray:
     return np.hstack([0.8 * np.sin(2.1 * t), 0.6 * np.cos(1.3 * t + 0.4), 0.5 * np.sin(3.1 * t + 1.0)])
 
 
-def _rotation(t0: float, t1: float, steps: int = 400) -> Rotation:
-    """Exact-enough rotation R_Bprev_Bcur over [t0, t1] [s] (fine midpoint integration)."""
-    R = Rotation.identity()
+def _rotations(t0: np.ndarray, t1: np.ndarray, steps: int = 200) -> Rotation:
+    """Exact-enough rotations R_Bprev_Bcur over each [t0, t1] [s] (fine midpoint integration)."""
+    R = Rotation.identity(len(t0))
     h = (t1 - t0) / steps
     for k in range(steps):
-        R = R * Rotation.from_rotvec(_omega(np.array([t0 + (k + 0.5) * h]))[0] * h)
+        R = R * Rotation.from_rotvec(_omega(t0 + (k + 0.5) * h) * h[:, None])
     return R
 
 
@@ -38,7 +38,7 @@ def _scene(td: float, bias: np.ndarray, noise: float = 0.0, seconds: float = 6.0
     t_cam = np.arange(0.2, seconds, 0.05)
     t_imu = np.arange(0.0, seconds + 0.3, 0.005)
     gyro = _omega(t_imu - td) + bias  # the sample stamped t_imu was taken at camera time t_imu - td
-    R_vis = [(_rotation(a, b) * Rotation.from_rotvec(rng.normal(0, noise, 3))) for a, b in zip(t_cam[:-1], t_cam[1:])]
+    R_vis = list(_rotations(t_cam[:-1], t_cam[1:]) * Rotation.from_rotvec(rng.normal(0, noise, (len(t_cam) - 1, 3))))
     return (t_imu * 1e9).astype(np.int64), gyro, (t_cam * 1e9).astype(np.int64), R_vis
 
 

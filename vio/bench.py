@@ -43,6 +43,7 @@ def run_bench(names: Sequence[str], out: Path, shared: Path | None = None, confi
     """
     from vio.errors import VioError
     from vio.sequences import SEQUENCES, bench_dataset, find_shared
+    from vio.timeline import soak_summary
 
     unknown = [s for s in names if s not in SEQUENCES]
     if unknown:
@@ -80,6 +81,7 @@ def run_bench(names: Sequence[str], out: Path, shared: Path | None = None, confi
             "ms_per_frame": {k: v.get("per_frame") for k, v in stage.items()},
             "peak_rss_mb": stats.get("peak_rss_mb"),
             "resets": (stats.get("backend") or {}).get("resets"),
+            "soak": soak_summary(stats.get("timeline") or []),
         })
         print(f"[bench] {name}: ATE se3 {rows[-1]['ate_se3_m']:.4f} m, RTF {rows[-1]['real_time_factor']:.2f}",
               flush=True)
@@ -94,7 +96,8 @@ def run_bench(names: Sequence[str], out: Path, shared: Path | None = None, confi
 def format_table(rows: list[dict[str, Any]]) -> str:
     """Markdown table of benchmark rows."""
     head = ("| sequence | frames | KFs | ATE se3 [m] | ATE posyaw [m] | ATE rot [deg] | RPE 1 m [m] | RTF | "
-            "decode / frontend / backend [ms/frame] | peak RSS [MiB] | resets |")
+            "decode / frontend / backend [ms/frame] | peak RSS [MiB] | resets | "
+            "RSS at 10 / 50 / 100 % [MiB] | CPU ms/frame first / last 10 % |")
     ncols = head.count("|") - 1
     lines = [head, "|" + "|".join(["---"] * ncols) + "|"]
     for r in rows:
@@ -107,6 +110,16 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f"| {r['name']} | {r['frames']} | {r['keyframes']} | {r['ate_se3_m']:.4f} | {r['ate_posyaw_m']:.4f} | "
             f"{r['ate_rot_se3_deg']:.2f} | {rpe} | {r['real_time_factor']:.2f} | {per} | {r['peak_rss_mb']:.0f} | "
-            f"{r['resets']} |"
+            f"{r['resets']} | {_soak_cells(r.get('soak') or {})} |"
         )
     return "\n".join(lines)
+
+
+def _soak_cells(soak: dict[str, Any]) -> str:
+    """The two soak cells of a row (from :func:`vio.timeline.soak_summary`): RSS and CPU time per frame."""
+    def f(v: float | None, fmt: str) -> str:
+        return "n/a" if v is None else format(v, fmt)
+
+    rss = " / ".join(f(soak.get(f"rss_mb_{p}"), ".0f") for p in (10, 50, 100))
+    ms = " / ".join(f(soak.get(k), ".1f") for k in ("cpu_ms_per_frame_first10", "cpu_ms_per_frame_last10"))
+    return f"{rss} | {ms}"

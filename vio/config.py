@@ -20,6 +20,7 @@ from vio.configtools import from_mapping, require, to_mapping
 from vio.errors import ConfigError
 from vio.frontend.config import FrontendConfig
 from vio.frontend.loop import LoopConfig
+from vio.dense.config import DenseConfig
 from vio.health import HealthLimits
 from vio.recovery import RecoveryConfig
 
@@ -34,6 +35,7 @@ class VioConfig:
         loop: loop-closure detection and verification (``vio.frontend.loop``).
         posegraph: global pose graph optimised when a loop is accepted (``vio.backend.posegraph``).
         health: when a run counts as degraded or untrusted (``vio.health``).
+        dense: dense stereo depth, TSDF fusion and occupancy of ``vio map`` / ``vio run --dense`` (``vio.dense``).
         recovery: long tracking losses and resets: relocalisation, separate segments (``vio.recovery``).
         seed: seed of every random stream (RANSAC is seeded through OpenCV's RNG).
         threads: CPU threads a run may use: 1 keeps everything in the main thread (one-core timings);
@@ -49,6 +51,7 @@ class VioConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
     posegraph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     health: HealthLimits = field(default_factory=HealthLimits)
+    dense: DenseConfig = field(default_factory=DenseConfig)
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     seed: int = 0
     threads: int = 0
@@ -85,14 +88,7 @@ def load_config(path: str | Path | None) -> VioConfig:
         cfg = from_mapping(VioConfig, data)
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from err
-    for part in (cfg.frontend, cfg.backend, cfg.loop, cfg.posegraph):
-        validated = getattr(part, "validated", None)
-        if validated is not None:
-            try:
-                validated()
-            except ConfigError as err:
-                raise ConfigError(f"{path}: {err}") from err
-    return cfg
+    return cfg  # every section checked its ranges when it was built
 
 
 def dump_config(cfg: VioConfig) -> str:

@@ -101,7 +101,6 @@ class LoopClosure:
         self._in_map_frame = False
         self.breaks: list[tuple[int, int]] = []  # (lost_from_t_ns, lost_to_t_ns) of each event
         self._break_sigmas = np.zeros(6)
-        self._lift_before_ns: int | None = None
         self._bridged = False  # an accepted loop crossed a break since the last optimisation
 
     def on_keyframe(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations,
@@ -114,9 +113,9 @@ class LoopClosure:
         """
         self.kf_t_ns[kf] = int(t_ns)
         if self._executor is None:
-            return self._apply(kf, self.detector.process(kf, t_ns, left, obs, self._lift_before_ns), keyframe_poses)
+            return self._apply(kf, self.detector.process(kf, t_ns, left, obs), keyframe_poses)
         loop = self.collect(keyframe_poses)
-        self._pending = (kf, self._executor.submit(self.detector.process, kf, t_ns, left, obs, self._lift_before_ns))
+        self._pending = (kf, self._executor.submit(self.detector.process, kf, t_ns, left, obs))
         return loop
 
     def add_break(self, lost_from_t_ns: int, lost_to_t_ns: int, edge_sigmas: np.ndarray, lift_gap: bool) -> None:
@@ -127,8 +126,11 @@ class LoopClosure:
         """
         self.breaks.append((int(lost_from_t_ns), int(lost_to_t_ns)))
         self._break_sigmas = np.asarray(edge_sigmas, np.float64)
-        if lift_gap:
-            self._lift_before_ns = max(self._lift_before_ns or 0, int(lost_from_t_ns))
+        if lift_gap:  # in the worker's queue when there is one: it runs before the next query, never during one
+            if self._executor is None:
+                self.detector.lift_gap(lost_from_t_ns)
+            else:
+                self._executor.submit(self.detector.lift_gap, int(lost_from_t_ns))
 
     def _weak_edges(self, t_ns: np.ndarray) -> dict[int, np.ndarray]:
         """Odometry edges k (keyframe times ``t_ns`` (N,) [ns]) that cross a break -> their sigmas."""
@@ -187,7 +189,7 @@ class LoopClosure:
         initial = self._initial(T_odom)
         if self.anchors:
             T_map_B = optimize_in_map(T_odom, self._own_loops(len(T_odom)), self._anchors(len(T_odom)), initial,
-                                      self.pg_cfg).T_map_B
+                                      self.pg_cfg, weak_edges=weak).T_map_B
         else:
             T_map_B = optimize_pose_graph(T_odom, self.loops, self.pg_cfg, initial=initial, weak_edges=weak).T_map_B
         T_map_odom_new = T_map_B[-1] @ np.linalg.inv(T_odom[-1])
@@ -249,7 +251,8 @@ class LoopClosure:
         if anchors:
             if self.relocalised is None:  # the first match arrived with the last keyframe
                 self.relocalised = (anchors[0].query_kf, int(keyframes[-1].t_ns))
-            res = optimize_in_map(T_odom, loops, anchors, self._initial(T_odom), self.pg_cfg)
+            res = optimize_in_map(T_odom, loops, anchors, self._initial(T_odom), self.pg_cfg,
+                                  weak_edges=self._weak_edges(np.array([k.t_ns for k in keyframes])))
             self._map_inlier = res.anchor_inlier
             self.final = PoseGraphResult(res.T_map_B, res.loop_inlier, res.loop_inlier.astype(float), res.ms)
         else:

@@ -51,13 +51,14 @@ class Sequence(Protocol):
 @dataclass(frozen=True)
 class Progress:
     """Reported after every frame: ``done`` of ``total`` frames, the online estimate (None while initialising),
-    the number of tracks, and the frame's observations (for a live viewer; pose in ``estimate``)."""
+    the number of tracks, the frame's observations and its raw images (for a live viewer)."""
 
     done: int
     total: int
     estimate: FrameEstimate | None
     tracks: int
     obs: FrameObservations | None = None
+    frame: StereoFrame | None = None
 
 
 class Pipeline:
@@ -84,8 +85,9 @@ class Pipeline:
         cv2.setNumThreads(1)  # OpenCV's parallel loops would make RANSAC draws depend on scheduling
         cv2.setRNGSeed(cfg.seed)
         tracker = StereoTracker(seq.rig, cfg.frontend)
-        smoother = Smoother(tracker.camera, seq.imu_noise, cfg.backend)
-        toff = TimeOffsetEstimator(tracker.camera.T_B_Rl[:3, :3], cfg.backend.time_offset)
+        smoother = Smoother(tracker.camera, seq.imu_noise, cfg.backend, max_keyframe_gap_s=cfg.frontend.kf_max_gap_s)
+        toff = TimeOffsetEstimator(tracker.camera.T_B_Rl[:3, :3], cfg.backend.time_offset if smoother.uses_imu
+                                   else replace(cfg.backend.time_offset, estimate=False))  # no IMU: nothing to align
         frame_idx = seq.index_range(start_s, seconds)
         loop = LoopClosure(tracker.camera, cfg.loop, cfg.posegraph, cfg.seed, self.prior_map, self.map_path,
                            self.update_map, int(seq.frame_t_ns[frame_idx[0]]) if len(frame_idx) else None
@@ -97,7 +99,7 @@ class Pipeline:
         decoded = seq.frames_with_imu(start_s, seconds)
         if cfg.effective_threads() >= 2:
             decoded = prefetch(decoded, depth=4)             # decode ahead on the second core
-        frames = ImuRetimer(decoded, lambda: toff.offset_ns, toff.add_imu)  # IMU in camera time
+        frames = ImuRetimer(decoded, lambda: toff.offset_ns, toff.add_imu, cfg.backend.imu_gap_s * 1e9)  # camera time
         timeline = Timeline(cfg.timeline_every_s)           # RSS and time per frame every few seconds
         for done in range(1, len(frame_idx) + 1):
             with clock("decode"):
@@ -121,22 +123,16 @@ class Pipeline:
             if estimate is not None:
                 online.append(estimate.t_ns, estimate.T_W_B if loop is None else loop.to_map(estimate.T_W_B))
             health.add(frame.index, frame.t_ns, obs.status.value, len(obs), int(np.isfinite(obs.uv_right[:, 0]).sum()),
-                       obs.is_keyframe, _imu_status(imu, smoother), smoother.resets)
+                       obs.is_keyframe, smoother.imu_status, smoother.resets)
             timeline.on_frame(obs.t_ns, done, smoother)
             if progress is not None:
-                progress(Progress(done, len(frame_idx), estimate, len(obs), obs))
+                progress(Progress(done, len(frame_idx), estimate, len(obs), obs, frame))
         t_ns = seq.frame_t_ns[frame_idx]
         duration_s = float(t_ns[-1] - t_ns[0]) * 1e-9 if len(t_ns) > 1 else 0.0
         result = _finish(tracker, smoother, loop, recovery, online.trajectory(), clock, health, duration_s)
         result.stats.update(toff.finish())                   # time_offset_s, time_offset_sigma_s
         result.stats["timeline"] = timeline.samples()
         return replace(result, pose_covariance=smoother.pose_covariances())
-
-
-def _imu_status(imu: ImuBatch | None, smoother: Smoother) -> str:
-    """The frame's IMU health word for ``frames.csv``: ok, gap (bridged by vision), none (stereo-only run)
-    or uninitialised (the backend's :attr:`Smoother.imu_status`)."""
-    return smoother.imu_status
 
 
 class StageClock:

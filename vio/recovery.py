@@ -117,6 +117,10 @@ class Recovery:
         self._resets, self._prev_t = resets, t
 
     def _open(self, kind: str, lost_from: int, lost_to: int) -> None:
+        if self.events and self.events[-1].lost_to_t_ns == lost_to:  # a reset as tracking came back: one event
+            ev = self.events[-1]
+            ev.kind, ev.lost_from_t_ns = f"{ev.kind}, {kind}", min(ev.lost_from_t_ns, lost_from)
+            return
         self.events.append(LossEvent(kind, lost_from, lost_to))
         how = ("querying every earlier keyframe" if self.loop is not None and self.cfg.relocalise
                else "no relocalisation (loop closure or recovery.relocalise off)")
@@ -149,16 +153,20 @@ class Recovery:
 
         kept = [(lc, int(piece_of[lc.match_kf]), int(piece_of[lc.query_kf])) for lc, ok in loops
                 if ok and lc.query_kf < len(t_kf) and lc.match_kf < len(t_kf)]
-        for _, pm, pq in kept:
+        links = [(pm, pq) for _, pm, pq in kept]
+        links += [(i - 1, i) for i in range(1, len(b) + 1) if not np.any(piece_of == i)]  # no keyframe: no frame
+        for pm, pq in links:
             parent[max(root(pm), root(pq))] = min(root(pm), root(pq))
         roots = [root(i) for i in range(len(b) + 1)]
         label = {r: s for s, r in enumerate(dict.fromkeys(roots))}  # segment numbers in time order
         piece_segment = [label[r] for r in roots]
         for i, ev in enumerate(self.events):
             ev.segment = piece_segment[i + 1]
-            if roots[i + 1] != roots[i]:
+            if roots[i + 1] == i + 1:  # not connected to any piece before the event
                 continue
-            span = [lc for lc, pm, pq in kept if pm <= i < pq and roots[pm] == roots[i]]
+            span = [lc for lc, pm, pq in kept if pm <= i < pq and roots[pm] == roots[i + 1]]
+            if not span:  # a piece without keyframes, joined to the one before it
+                continue
             first = min(span, key=lambda lc: t_kf[lc.query_kf])
             ev.relocalised_t_ns = int(t_kf[first.query_kf])
             before = np.flatnonzero(t_kf < ev.lost_from_t_ns)

@@ -11,8 +11,8 @@ from pathlib import Path
 def run_dataset(dataset: Path, out: Path, config_path: Path | None = None, start_s: float = 0.0,
                 seconds: float | None = None, show_progress: bool = True, loop_closure: bool | None = None,
                 viz: str | None = None, bag_options: dict | None = None, map_options: "MapOptions | None" = None,
-                use_imu: bool | None = None, time_offset_s: float | None = None, threads: int | None = None
-                ) -> Path:
+                use_imu: bool | None = None, time_offset_s: float | None = None, threads: int | None = None,
+                dense: bool = False) -> Path:
     """Open ``dataset``, run the pipeline, write ``out`` atomically; returns ``out``.
 
     ``start_s`` / ``seconds`` select the span [s from the first frame]; ``loop_closure``
@@ -22,6 +22,7 @@ def run_dataset(dataset: Path, out: Path, config_path: Path | None = None, start
     ``map_options``: localise in a saved map / extend it (:class:`vio.maprun.MapOptions`).
     ``use_imu``: False runs stereo-only (overrides ``backend.use_imu``; None: keep it).
     ``threads``: CPU threads (overrides ``threads``; None: keep it).
+    ``dense``: also build the dense map of the run into ``out/dense`` (``vio map``, config section ``dense``).
     ``time_offset_s``: camera-IMU offset ``t_d`` to start from (``t_imu = t_cam + t_d``; see :func:`with_time_offset`).
     """
     from dataclasses import replace
@@ -67,7 +68,7 @@ def run_dataset(dataset: Path, out: Path, config_path: Path | None = None, start
     if viz is not None:
         from vio.viewer import LiveViewer
 
-        live = LiveViewer(viz)
+        live = LiveViewer(viz, seq.rig)
 
     def on_progress(p: Progress) -> None:
         bar.update(1)
@@ -117,7 +118,28 @@ def run_dataset(dataset: Path, out: Path, config_path: Path | None = None, start
     if judged is not None and judged.status == "degraded":
         # A degraded result is never silent: this line goes to stderr even with -q.
         print(f"vio run: degraded: {'; '.join(judged.reasons)}", file=sys.stderr)
+    if dense:
+        _dense_map(Path(out), Path(dataset), config.dense, show_progress, result.trajectory)
     return Path(out)
+
+
+def _dense_map(run_dir: Path, dataset: Path, cfg, show_progress: bool, trajectory) -> None:
+    """The dense map of a finished run folder (``vio run --dense``), written atomically into ``run_dir/dense``."""
+    from vio.dense import build_dense_map, write_dense_map
+    from vio.progress import progress_bar
+
+    bar = progress_bar(f"vio map {run_dir.name}", unit="keyframe", quiet=not show_progress)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        result = build_dense_map(run_dir, dataset, cfg, progress)
+    finally:
+        bar.close()
+    out = write_dense_map(run_dir / "dense", result, trajectory)
+    print(f"dense map written to {out}")
 
 
 def with_time_offset(config: "VioConfig", time_offset_s: float | None,

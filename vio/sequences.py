@@ -96,6 +96,8 @@ SEQUENCES: dict[str, BenchSequence] = {s.name: s for s in (
     BenchSequence("semireal-v101-60", seconds=60.0, semi_real=True),
     BenchSequence("semireal-v101-full", seconds=1000.0, semi_real=True),
     BenchSequence("real-head", real_head=True),
+    BenchSequence("soak-10min", seconds=600.0, loop=True),   # long runs: flat memory, constant time per frame
+    BenchSequence("soak-30min", seconds=1800.0, loop=True),
 )}
 DEFAULT_BENCH = ("synth-60", "semireal-v101-60")
 
@@ -114,3 +116,17 @@ def bench_dataset(seq: BenchSequence, shared: Path) -> tuple[Path, Path | None]:
     if seq.semi_real:
         return synth_cached(seq.seconds, seq.seed, trajectory_tum=v101_gt, imu_csv=v101_imu), None
     return synth_cached(seq.seconds, seq.seed, loop=seq.loop), None
+
+
+def open_named(name: str, shared: Path | None = None):
+    """A ``vio bench`` sequence name (generated and cached on first use) or an ASL folder ->
+    (folder, opened :class:`vio.datasets.euroc.EurocSequence`, ground-truth Trajectory or None)."""
+    from vio.datasets.euroc import open_euroc
+    from vio.datasets.trajectory_io import read_tum
+
+    if name in SEQUENCES:
+        dataset, gt_path = bench_dataset(SEQUENCES[name], find_shared(shared))
+    else:
+        dataset, gt_path = Path(name), None
+    seq = open_euroc(dataset)
+    return Path(dataset), seq, (read_tum(gt_path) if gt_path else seq.ground_truth)

@@ -90,7 +90,8 @@ def at_fraction(samples: list[dict[str, Any]], fraction: float) -> dict[str, Any
 
 
 def tenths(samples: list[dict[str, Any]], key: str = "cpu_ms_per_frame") -> list[float | None]:
-    """Mean ``key`` per frame over each tenth of the run's data time, frame-weighted (None: no sample there)."""
+    """Mean ``key`` per frame over each tenth of the run's data time, frame-weighted by the sample windows that
+    end in it; a tenth in which no window ends (sampling coarser than a tenth) takes the window covering it."""
     if not samples:
         return [None] * 10
     t_end = samples[-1]["t_s"]
@@ -102,7 +103,11 @@ def tenths(samples: list[dict[str, Any]], key: str = "cpu_ms_per_frame") -> list
         prev = s["frame"]
         sums[i] += s[key] * n
         frames[i] += n
-    return [sums[i] / frames[i] if frames[i] else None for i in range(10)]
+    out: list[float | None] = [sums[i] / frames[i] if frames[i] else None for i in range(10)]
+    for i in range(8, -1, -1):  # the covering window is the next one that ends later
+        if out[i] is None:
+            out[i] = out[i + 1]
+    return out
 
 
 def soak_summary(samples: list[dict[str, Any]]) -> dict[str, Any]:

@@ -32,6 +32,19 @@ class TimeArithmetic(enum.Enum):
     EVO_FLOAT_S = "evo_float_s"
 
 
+def span_indices(t_ns: np.ndarray, start_s: float = 0.0, seconds: float | None = None) -> range:
+    """Indices of the sorted (N,) int64 stamps [ns] in [t_ns[0] + start_s, t_ns[0] + start_s + seconds]
+    (to the end when ``seconds`` is None): the frames a run over that span processes."""
+    if len(t_ns) == 0:
+        return range(0)
+    t0 = int(t_ns[0]) + int(round(start_s * 1e9))
+    i0 = int(np.searchsorted(t_ns, t0, side="left"))
+    if seconds is None:
+        return range(i0, len(t_ns))
+    i1 = int(np.searchsorted(t_ns, t0 + int(round(seconds * 1e9)), side="right"))
+    return range(i0, max(i0, i1))
+
+
 def _seconds(t_ns: np.ndarray) -> np.ndarray:
     """(N,) float64 seconds, correctly rounded from int ns (equal to parsing 's.nnnnnnnnn')."""
     return np.array([t / 1_000_000_000 for t in np.asarray(t_ns, dtype=np.int64).tolist()], dtype=np.float64)

@@ -43,7 +43,8 @@ class FrameView:
     Attributes:
         index: frame index; t_ns: timestamp [ns].
         T_W_B: (4, 4) body pose in W, or None while the estimator initialises.
-        obs: the frontend's observations (rectified pixels, and the rectified left image when kept).
+        obs: the frontend's observations (rectified pixels).
+        image: (H, W) uint8 rectified left image the pixels refer to, or None (not shown).
         status: a short health word (``ok``, ``initialising``, ``lost``, ...).
     """
 
@@ -51,6 +52,7 @@ class FrameView:
     t_ns: int
     T_W_B: np.ndarray | None
     obs: FrameObservations | None
+    image: np.ndarray | None = None
     status: str = "ok"
 
 
@@ -98,11 +100,11 @@ class RerunLog:
             T = np.asarray(view.T_W_B, dtype=np.float64)
             self.rec.log("world/body", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
         obs = view.obs
+        if view.image is not None:
+            # JPEG keeps a minute of 752x480 frames near 20 MB instead of 400 MB raw.
+            self.rec.log("world/body/cam0/image",
+                         rr.Image(view.image, color_model="L").compress(jpeg_quality=self.jpeg_quality))
         if obs is not None:
-            if obs.image_left is not None:
-                # JPEG keeps a minute of 752x480 frames near 20 MB instead of 400 MB raw.
-                self.rec.log("world/body/cam0/image",
-                             rr.Image(obs.image_left, color_model="L").compress(jpeg_quality=self.jpeg_quality))
             stereo = np.isfinite(obs.uv_right[:, 0])
             colors = np.where(stereo[:, None], [[40, 200, 80]], [[255, 150, 30]]).astype(np.uint8)
             self.rec.log("world/body/cam0/image/tracks",
@@ -247,10 +249,10 @@ def _replay_frames(log: RerunLog, seq, est: Trajectory, cfg, stats: dict, every:
         R_pred = None if imu is None else integrate_gyro(imu, zero_bias)
         obs = tracker.track(frame, R_pred)
         i = pose_at.get(int(frame.t_ns))
-        keep_image = frame.index % max(every, 1) == 0
-        shown = obs if keep_image else FrameObservations(obs.t_ns, obs.track_ids, obs.uv_left, obs.uv_right,
-                                                         obs.is_keyframe, obs.status)
-        log.frame(FrameView(frame.index, frame.t_ns, None if i is None else T_all[i], shown,
+        image = None
+        if frame.index % max(every, 1) == 0:
+            image = obs.image_left if obs.image_left is not None else tracker.rectify_left(frame.left)
+        log.frame(FrameView(frame.index, frame.t_ns, None if i is None else T_all[i], obs, image,
                             "ok" if i is not None else "no pose"))
         if progress is not None:
             progress(frame.index)
@@ -289,8 +291,16 @@ def _loop_lines(loops: list[dict], keyframes: Trajectory) -> list[tuple[np.ndarr
 class LiveViewer:
     """Feeds a :class:`RerunLog` from the pipeline's progress reports while ``vio run --viz`` runs."""
 
-    def __init__(self, dest: str | Path) -> None:
+    def __init__(self, dest: str | Path, rig=None) -> None:
+        """``rig``: the dataset's :class:`vio.types.StereoRig`, to rectify the left images the frontend
+        did not rectify itself (None: only those are shown)."""
         self.log = RerunLog(dest)
+        self._rectifier = None
+        if rig is not None:
+            from vio.frontend.rectify import Rectifier
+
+            self._rectifier = Rectifier(rig)
+            self.log.camera(self._rectifier.camera)
 
     def on_progress(self, p) -> None:
         """One :class:`vio.pipeline.Progress` report."""
@@ -298,7 +308,10 @@ class LiveViewer:
         if obs is None:
             return
         est = p.estimate
-        self.log.frame(FrameView(p.done - 1, obs.t_ns, None if est is None else est.T_W_B, obs,
+        image = obs.image_left
+        if image is None and self._rectifier is not None and p.frame is not None:
+            image = self._rectifier.remap(p.frame.left, 0)
+        self.log.frame(FrameView(p.done - 1, obs.t_ns, None if est is None else est.T_W_B, obs, image,
                                  "initialising" if est is None else obs.status.value))
 
     def finish(self, result) -> None:

@@ -123,12 +123,7 @@ def effective_config(mapping: dict[str, Any]) -> Any:
     from vio.config import VioConfig
     from vio.configtools import from_mapping
 
-    cfg = from_mapping(VioConfig, mapping)
-    for f in dataclasses.fields(cfg):
-        validated = getattr(getattr(cfg, f.name), "validated", None)
-        if callable(validated):
-            validated()
-    return cfg
+    return from_mapping(VioConfig, mapping)  # every section checks its ranges when it is built
 
 
 def _grid_name(name: str, combo: dict[str, Any]) -> str:
@@ -137,7 +132,7 @@ def _grid_name(name: str, combo: dict[str, Any]) -> str:
     return name + "/" + ",".join(f"{k}={v}" for k, v in zip(keys, combo.values()))
 
 
-def _sequences(plan: Path, raw: Any, shared: Path | None, resolve_bench: bool) -> tuple[SequenceRef, ...]:
+def _sequences(plan: Path, raw: Any, shared: Path | None, resolve: bool) -> tuple[SequenceRef, ...]:
     if not isinstance(raw, list) or not raw:
         raise _err(plan, "sequences", "expected a non-empty list of folders, bags or bench:NAME")
     out: list[SequenceRef] = []
@@ -153,7 +148,7 @@ def _sequences(plan: Path, raw: Any, shared: Path | None, resolve_bench: bool) -
         if not isinstance(item, str) or not item:
             raise _err(plan, key, f"expected a path or bench:NAME, got {item!r}")
         if item.startswith(BENCH_PREFIX):
-            ref = _bench(plan, key, item[len(BENCH_PREFIX):], shared, resolve_bench)
+            ref = _bench(plan, key, item[len(BENCH_PREFIX):], shared, resolve)
             ref = SequenceRef(str(label or ref.label), ref.path, gt or ref.gt_tum)
         else:
             p = Path(item).expanduser()
@@ -224,7 +219,7 @@ def load_plan(path: str | Path, resolve_bench: bool = True) -> Plan:
             raise _err(path, str(k), f"unknown plan key; {hint}")
     shared = data.get("shared")
     shared = None if shared is None else (path.parent / str(shared)).resolve()
-    sequences = _sequences(path, data.get("sequences"), shared, resolve_bench)
+    _sequences(path, data.get("sequences"), shared, resolve=False)  # check names before any rendering
     seconds = data.get("seconds")
     seconds = None if seconds is None else _number(path, "seconds", seconds, 0.0, True)
     start = _number(path, "start", data.get("start", 0.0), 0.0, False)
@@ -239,14 +234,18 @@ def load_plan(path: str | Path, resolve_bench: bool = True) -> Plan:
 
     base: dict[str, Any] = {}
     if data.get("config") is not None:
-        cfg_file = path.parent / str(data["config"])
-        base = to_mapping(load_config(cfg_file))
+        try:
+            base = to_mapping(load_config(path.parent / str(data["config"])))
+        except ConfigError as err:
+            raise _err(path, "config", str(err)) from None
     raw_vars = data.get("variants") or {"default": {}}
     if not isinstance(raw_vars, dict):
         raise _err(path, "variants", "expected a mapping name -> config overrides")
     grid = data.get("grid") or {}
     if not isinstance(grid, dict) or any(not isinstance(v, list) or not v for v in grid.values()):
         raise _err(path, "grid", "expected a mapping dotted.key -> non-empty list of values")
+    if "seed" in grid:
+        raise _err(path, "grid.seed", "seeds are set by the plan's 'seeds' key")
     variants: dict[str, dict[str, Any]] = {}
     for name, over in raw_vars.items():
         over = over or {}
@@ -288,6 +287,7 @@ def load_plan(path: str | Path, resolve_bench: bool = True) -> Plan:
     plots = data.get("eval_plots", False)
     if not isinstance(plots, bool):
         raise _err(path, "eval_plots", f"expected true/false, got {plots!r}")
+    sequences = _sequences(path, data.get("sequences"), shared, resolve_bench)
     return Plan(path, sequences, variants, tuple(seeds), reps, start, seconds, base, eval_cfg, plots, compare, best)
 
 

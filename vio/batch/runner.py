@@ -31,10 +31,8 @@ RECORD_FILE = "batch.json"
 
 def _open_sequence(path: str) -> Any:
     """The dataset behind ``path`` (folder or bag) through the readers' single entry point."""
-    try:
-        from vio.datasets import open_dataset  # folders and bags
-    except ImportError:
-        from vio.datasets.euroc import open_euroc as open_dataset
+    from vio.datasets.open import open_dataset  # folders and bags
+
     return open_dataset(path)
 
 

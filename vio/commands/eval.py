@@ -195,7 +195,9 @@ def run(args: argparse.Namespace) -> int:
         inputs["align_from"] = str(args.align_from)
     res = evaluate(gt, est, cfg, alignment=fixed)
     events = read_events(Path(run_dir or est_path) / "frames.csv") if _is_run_dir(run_dir or est_path) else None
-    rep = write_report(res, out, inputs=inputs, loops=loops, plots=not args.no_plots, events=events)
+    picture = Path(run_dir or est_path) / "dense" / "occupancy.png"
+    images = {"occupancy": picture.read_bytes()} if picture.is_file() else None
+    rep = write_report(res, out, inputs=inputs, loops=loops, plots=not args.no_plots, events=events, images=images)
     print(summary_table(res, rep))
     print(f"report: {out}")
     return 0

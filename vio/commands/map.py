@@ -17,7 +17,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--voxel", type=float, default=None, metavar="M", help="TSDF voxel edge [m] (default dense.voxel_m)")
     p.add_argument("--device", choices=["cpu", "cuda", "numpy"], default=None,
                    help="TSDF integration: cpu (Open3D), cuda (CuPy), numpy (the CuPy code on the CPU)")
-    p.add_argument("--config", type=Path, default=None, help="YAML with a `dense:` section (see `vio config`)")
+    p.add_argument("--config", type=Path, default=None, help="vio configuration YAML; its `dense:` section is used (see `vio config`)")
     p.set_defaults(func=run)
 
 
@@ -37,7 +37,6 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, voxel_m=args.voxel)
     if args.device is not None:
         cfg = replace(cfg, device=Device(args.device))
-    cfg.validated()
     bar = progress_bar(f"vio map {Path(args.run_dir).name}", unit="keyframe", quiet=args.quiet)
 
     def progress(done: int, total: int) -> None:

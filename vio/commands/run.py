@@ -20,6 +20,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=None, help="YAML overrides (see `vio config`)")
     p.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds")
     p.add_argument("--seconds", type=float, default=None, metavar="N", help="process N seconds only")
+    p.add_argument("--dense", action="store_true",
+                   help="also build the dense map (TSDF mesh, occupancy grid) into RUN_DIR/dense, as `vio map` does")
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="CPU threads: 1 = all in one thread, 2+ = decode ahead in a worker (default: config, 0 = auto)")
     p.add_argument("--viz", nargs="?", const="spawn", default=None, metavar="DEST",
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     result_dir = run_dataset(args.dataset, out, config_path=args.config, start_s=args.start, seconds=args.seconds,
                              loop_closure=args.loop_closure, show_progress=not args.quiet, viz=args.viz,
                              use_imu=False if args.no_imu else None, time_offset_s=args.time_offset,
-                             threads=args.threads,
+                             threads=args.threads, dense=args.dense,
                              bag_options=bag_options(args), map_options=MapOptions(args.map, args.require_map,
                                                                                    args.update_map))
     print(f"run written to {result_dir}")

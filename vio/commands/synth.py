@@ -8,7 +8,9 @@ IMU_CSV`` (semi-real) renders along a real trajectory and copies the real IMU
 rows as-is (ground-truth biases unknown: written as zeros). ``--scene-seed N``
 fixes the room, so sessions with other ``--seed`` values fly other paths
 through the same room, in the same ground-truth world frame (map, then
-localise). The folder is written atomically: an interrupted run leaves nothing
+localise). ``--rig tumvi`` renders through TUM-VI's 512x512 equidistant
+fisheye pair instead (BMI160 IMU noise, ground truth in ``mocap0`` as TUM-VI
+ships it). The folder is written atomically: an interrupted run leaves nothing
 behind.
 """
 

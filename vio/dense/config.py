@@ -69,9 +69,8 @@ class DenseConfig:
         """Truncation distance [m]."""
         return self.trunc_voxels * self.voxel_m
 
-    def validated(self) -> "DenseConfig":
-        """Return self after range checks (ConfigError naming the key otherwise)."""
-        self.stereo.validated()
+    def __post_init__(self) -> None:
+        # Range checks when the dataclass is built, like every other config (ConfigError naming the key).
         if not self.voxel_m > 0:
             raise ConfigError(f"dense.voxel_m: must be > 0, got {self.voxel_m}")
         if not self.trunc_voxels >= 1:
@@ -89,26 +88,10 @@ class DenseConfig:
             raise ConfigError(f"dense.band_max_m: must exceed band_min_m ({self.band_min_m}), got {self.band_max_m}")
         if not 0 < self.free_thresh < self.occupied_thresh < 1:
             raise ConfigError("dense.free_thresh, dense.occupied_thresh: need 0 < free_thresh < occupied_thresh < 1")
-        return self
 
 
 def load_dense_config(path: Path | None) -> DenseConfig:
-    """DenseConfig from the ``dense:`` section of a YAML file (None: defaults)."""
-    import yaml
+    """The ``dense`` section of a ``vio`` configuration file (None: defaults)."""
+    from vio.config import load_config
 
-    from vio.configtools import from_mapping
-
-    if path is None:
-        return DenseConfig()
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML ({getattr(err, 'problem', err)})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("dense", {}), dict):
-        raise ConfigError(f"{path}: expected a mapping with a `dense:` mapping")
-    try:
-        return from_mapping(DenseConfig, data.get("dense"), "dense")
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from err
+    return load_config(path).dense

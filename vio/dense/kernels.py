@@ -123,19 +123,15 @@ def free_space_hits(xp: Any, hits: Any, origin_index: np.ndarray, voxel_m: float
     keep = s < (length * np.float32(1.0 / voxel_m)).reshape(-1, 1)
     ray, k = xp.nonzero(keep)
     f = k.astype(xp.float32) / scale[ray]
-    idx = [xp.floor(np.float32(c[a]) + dir_w[a][ray] * f).astype(xp.int32) for a in range(3)]
+    ix, iy, iz = (xp.floor(np.float32(c[a]) + dir_w[a][ray] * f).astype(xp.int32) for a in range(3))
     shape = hits.shape
-    inb = (idx[0] >= 0) & (idx[1] >= 0) & (idx[2] >= 0) & (idx[0] < shape[0]) & (idx[1] < shape[1]) & (
-        idx[2] < shape[2])
-    idx = xp.stack([i[inb] for i in idx], axis=1)
-    if idx.shape[0] == 0:
+    inb = (ix >= 0) & (iy >= 0) & (iz >= 0) & (ix < shape[0]) & (iy < shape[1]) & (iz < shape[2])
+    ix, iy, iz = ix[inb], iy[inb], iz[inb]
+    if ix.shape[0] == 0:
         return
     # count inside the samples' bounding box only (a frustum, not the whole volume)
-    lo = idx.min(axis=0)
-    span = idx.max(axis=0) - lo + 1
-    sub = [int(n) for n in span.tolist()]
-    rel = idx - lo
-    flat = (rel[:, 0] * sub[1] + rel[:, 1]) * sub[2] + rel[:, 2]
+    a = [int(i.min()) for i in (ix, iy, iz)]
+    sub = [int(i.max()) - lo + 1 for i, lo in zip((ix, iy, iz), a)]
+    flat = ((ix - a[0]).astype(xp.int64) * sub[1] + (iy - a[1])) * sub[2] + (iz - a[2])
     counts = xp.bincount(flat, minlength=sub[0] * sub[1] * sub[2]).reshape(sub)
-    a = [int(n) for n in lo.tolist()]
     hits[a[0]:a[0] + sub[0], a[1]:a[1] + sub[1], a[2]:a[2] + sub[2]] += counts.astype(hits.dtype)

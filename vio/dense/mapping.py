@@ -174,7 +174,7 @@ def build_dense_map(run_dir: str | Path, dataset: str | Path | None = None, cfg:
 
     Args:
         dataset: the EuRoC folder (None: the path in the run's stats.json).
-        cfg: dense parameters (validated here).
+        cfg: dense parameters.
         progress: called with (keyframes done, total).
         poses: body poses to fuse along instead of the run's (e.g. ground truth, or the estimate
             aligned to it for scoring); must hold every fused keyframe stamp.
@@ -183,7 +183,6 @@ def build_dense_map(run_dir: str | Path, dataset: str | Path | None = None, cfg:
     from vio.frontend.dense_depth import StereoDepth
     from vio.frontend.rectify import Rectifier
 
-    cfg.validated()
     run_dir = Path(run_dir)
     kfs, recorded = _read_run(run_dir)
     ds = Path(dataset) if dataset is not None else recorded
@@ -214,6 +213,8 @@ def build_dense_map(run_dir: str | Path, dataset: str | Path | None = None, cfg:
     valid = []
     for n, (i, T) in enumerate(zip(idx, T_W_C)):
         frame = seq.frame(int(i))
+        if frame.right is None:  # a left-only frame made a keyframe by the backend's time-gap rule: no stereo
+            continue
         left, right = rect.rectify_pair(frame.left, frame.right)
         c0 = time.process_time()
         depth = stereo.depth(left, right)

@@ -99,7 +99,10 @@ class Open3DTSDF:
 def _mesh_of(vbg: Any, min_weight: float) -> tuple[np.ndarray, np.ndarray]:
     if vbg.hashmap().size() == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    mesh = vbg.extract_triangle_mesh(weight_threshold=float(min_weight))
+    try:
+        mesh = vbg.extract_triangle_mesh(weight_threshold=float(min_weight))
+    except RuntimeError:  # Open3D raises when no voxel reaches the weight: the mesh is empty
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     if "positions" not in mesh.vertex or "indices" not in mesh.triangle:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     return mesh.vertex.positions.numpy().astype(np.float64), mesh.triangle.indices.numpy().astype(np.int64)
