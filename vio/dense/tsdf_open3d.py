@@ -20,7 +20,10 @@ def _o3d() -> tuple[Any, Any]:
     try:
         import open3d as o3d
         import open3d.core as o3c
-    except ImportError:
+    except ImportError as err:
+        if "libusb" in str(err):  # the wheel is there but a system library it links is not
+            raise VioError(f"Open3D is installed but cannot load ({err}); install the system library, e.g. "
+                           "`apt-get install libusb-1.0-0`") from None
         raise VioError("the dense map needs Open3D: pip install vio[dense]") from None
     return o3d, o3c
 
