@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vio.geometry import rigid_inverse
 from vio.types import CameraModel, DistortionModel, ImuNoise, StereoRig
 
 TUMVI_RESOLUTION = (512, 512)
@@ -45,22 +46,13 @@ TUMVI_ACC_RANDOM_WALK = 0.00086  # [m / s^3 / sqrt(Hz)]
 _R_B_CAM_NOMINAL = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _T_BS(T_cam_imu: np.ndarray) -> np.ndarray:
-    """Camera -> IMU (EuRoC ``T_BS``) from Kalibr's IMU -> camera ``T_cam_imu``; exact rigid inverse."""
-    R, t = T_cam_imu[:3, :3], T_cam_imu[:3, 3]
-    T = np.eye(4)
-    T[:3, :3] = R.T
-    T[:3, 3] = -R.T @ t
-    return T
-
-
 def tumvi_rig(rate_hz: float = TUMVI_CAMERA_RATE_HZ) -> StereoRig:
     """The TUM-VI 512x512 equidistant stereo rig (cam0 left, cam1 right) at ``rate_hz``."""
     w, h = TUMVI_RESOLUTION
     c0 = CameraModel(w, h, *TUMVI_CAM0_INTRINSICS, DistortionModel.EQUIDISTANT, TUMVI_CAM0_DISTORTION,
-                     _T_BS(TUMVI_CAM0_T_CAM_IMU), rate_hz)
+                     rigid_inverse(TUMVI_CAM0_T_CAM_IMU), rate_hz)
     c1 = CameraModel(w, h, *TUMVI_CAM1_INTRINSICS, DistortionModel.EQUIDISTANT, TUMVI_CAM1_DISTORTION,
-                     _T_BS(TUMVI_CAM1_T_CAM_IMU), rate_hz)
+                     rigid_inverse(TUMVI_CAM1_T_CAM_IMU), rate_hz)
     return StereoRig(c0, c1)
 
 

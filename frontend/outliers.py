@@ -18,15 +18,6 @@ def rotation_homography(K: np.ndarray, R_cur_prev: np.ndarray) -> np.ndarray:
     return K @ np.asarray(R_cur_prev, dtype=np.float64) @ np.linalg.inv(K)
 
 
-def rigid_inverse(T: np.ndarray) -> np.ndarray:
-    """Inverse of a (4, 4) rigid transform (rotation transposed, no general matrix inverse)."""
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
-
-
 def apply_homography(H: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Map (N, 2) pixels [px] with a (3, 3) homography -> (N, 2) pixels."""
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)

@@ -36,9 +36,10 @@ from vio.frontend.features import detect_features
 from vio.frontend.keyframes import KeyframeDecision, KeyframeSelector
 from vio.frontend.klt import inside, match_brightness, match_stereo, mean_std, track_temporal
 from vio.frontend.outliers import (apply_homography, check_with_pose, reject_fundamental, reject_pnp,
-                                   reject_rotation_2pt, rigid_inverse)
+                                   reject_rotation_2pt)
 from vio.frontend.rectify import Rectifier
 from vio.frontend.tracks import Tracks
+from vio.geometry import rigid_inverse
 from vio.stats import summarize
 from vio.warnings import warn
 from vio.types import (FrameObservations, RectifiedStereoCamera, StereoFrame, StereoRectification, StereoRig,

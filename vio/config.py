@@ -16,7 +16,7 @@ import yaml
 
 from vio.backend.config import BackendConfig
 from vio.backend.posegraph import PoseGraphConfig
-from vio.configtools import from_mapping, require, to_mapping
+from vio.configtools import from_mapping, read_yaml, require, to_mapping
 from vio.errors import ConfigError
 from vio.frontend.config import FrontendConfig
 from vio.frontend.loop import LoopConfig
@@ -72,14 +72,7 @@ def load_config(path: str | Path | None) -> VioConfig:
     if path is None:
         return VioConfig()
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
-        raise ConfigError(f"{where}: not valid YAML ({getattr(err, 'problem', err)})") from err
+    data = read_yaml(path, "config")
     if data is None:
         data = {}
     if not isinstance(data, dict):

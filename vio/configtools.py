@@ -112,3 +112,21 @@ def require(section: str, cfg: Any, names: tuple[str, ...], ok: Any, rule: str) 
         if not ok(value):
             key = f"{section}.{name}" if section else name
             raise ConfigError(f"{key}: must be {rule}, got {value!r}")
+
+
+def read_yaml(path: Any, what: str) -> Any:
+    """The parsed content of the YAML file ``path`` (None for an empty file); a missing file or invalid YAML is
+    one ConfigError naming the file (and line): ``PATH: WHAT file not found``, ``PATH:LINE: not valid YAML``."""
+    from pathlib import Path
+
+    import yaml
+
+    path = Path(path)
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: {what} file not found") from None
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
+        raise ConfigError(f"{where}: not valid YAML ({getattr(err, 'problem', err)})") from err

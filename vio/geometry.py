@@ -1,4 +1,4 @@
-"""Rotation helpers on numpy arrays (scipy ``Rotation`` underneath)."""
+"""Rotation and rigid-transform helpers on numpy arrays (scipy ``Rotation`` underneath)."""
 
 from __future__ import annotations
 
@@ -29,3 +29,11 @@ def integrate_gyro(imu: ImuBatch, bias_gyro: np.ndarray | None = None) -> np.nda
         R = R * step
     return R.as_matrix()
 
+
+def rigid_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of a (4, 4) rigid transform ``T_A_B`` -> ``T_B_A`` (rotation transposed, no general matrix inverse)."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out

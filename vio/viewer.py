@@ -148,16 +148,15 @@ def ground_truth_in_estimate_frame(gt: Trajectory, est: Trajectory) -> Trajector
     """Ground truth brought into the estimate's world frame by the SE3 alignment of the estimate to it."""
     from vio.eval.config import Alignment, EvalConfig
     from vio.eval.evaluate import evaluate
+    from vio.geometry import rigid_inverse
 
     try:
         res = evaluate(gt, est, EvalConfig(align=Alignment.SE3, rpe=(), segments_m=()))
     except VioError:
         return None
-    R, t = res.alignment.rotation, res.alignment.translation  # p_gt = R p_W + t
-    T_W_Wgt = np.eye(4)
-    T_W_Wgt[:3, :3] = R.T
-    T_W_Wgt[:3, 3] = -R.T @ t
-    return gt.transformed(T_W_Wgt)
+    T_Wgt_W = np.eye(4)  # p_gt = R p_W + t
+    T_Wgt_W[:3, :3], T_Wgt_W[:3, 3] = res.alignment.rotation, res.alignment.translation
+    return gt.transformed(rigid_inverse(T_Wgt_W))
 
 
 def read_entities(path: str | Path) -> dict[str, int]:

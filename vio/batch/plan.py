@@ -19,8 +19,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from vio import __version__
 from vio.errors import ConfigError
 
@@ -196,18 +194,11 @@ def load_plan(path: str | Path, resolve_bench: bool = True) -> Plan:
     ``shared`` (the shared data folder for bench sequences).
     """
     from vio.config import load_config
-    from vio.configtools import from_mapping, to_mapping
+    from vio.configtools import from_mapping, read_yaml, to_mapping
     from vio.eval.config import EvalConfig
 
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: plan file not found") from None
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
-        raise ConfigError(f"{where}: not valid YAML ({getattr(err, 'problem', err)})") from err
+    data = read_yaml(path, "plan")
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level (keys: {', '.join(PLAN_KEYS)})")
     for k in data:
