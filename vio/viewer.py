@@ -228,9 +228,11 @@ def record_run(run_dir: Path, out: Path, dataset: Path | None = None, every: int
 
 
 def _open(dataset: Path):
-    from vio.datasets.euroc import open_euroc
+    """The run's dataset through the readers' one entry point (an ASL folder, or a bag with detected topics and
+    its CameraInfo calibration)."""
+    from vio.datasets.open import open_dataset
 
-    return open_euroc(dataset)
+    return open_dataset(dataset)
 
 
 def _replay_frames(log: RerunLog, seq, est: Trajectory, cfg, stats: dict, every: int, progress) -> None:
