@@ -113,7 +113,7 @@ class MovingInitConfig:
     """Moving start (see ``vio.backend.moving_init``).
 
     Attributes:
-        keyframes: keyframes aligned at once.
+        keyframes: fewest keyframes aligned at once (more while they span less than ``min_span_s``).
         min_span_s: smallest time they must span [s].
         min_tracks: stereo tracks shared by consecutive keyframes.
         min_disparity_px: disparity limit for the points used [px].
@@ -220,6 +220,12 @@ class VisualConfig:
             densely, so the update cost grows faster than linearly with it (CPU per keyframe,
             `vio synth --seconds 20` through the real frontend, ~250 tracks/frame: 70 -> 24 ms,
             100 -> 30 ms, 150 -> 40 ms; ATE 1.2 / 1.0 / 0.9 cm).
+        max_landmark_span_s: a landmark's window stamp follows its observations for at most this long after
+            its first one [s], so it leaves the window at most ``max_landmark_span_s + lag_s`` after it was
+            first seen and its track starts a new landmark (0: no limit, the stamp is the last observation).
+            Shorter spans keep the marginal factors sparser (process CPU of the iSAM2 updates, recorded
+            frontends of synth-60 / semireal-v101-60: no limit 4.0 / 1.6 s, 1 s span 3.0 / 0.8 s, 0.5 s
+            span 1.7 / 0.7 s) at an accuracy cost that depends on the sequence (see the README).
         outlier_reproj_px: post-optimisation reprojection error that removes a landmark [px].
         outlier_min_depth_m: a landmark closer than this in front of a camera that observes it is removed
             too (behind the camera, or implausibly near) [m].
@@ -235,6 +241,7 @@ class VisualConfig:
     max_row_diff_px: float = 2.0
     min_keyframe_observations: int = 2
     max_landmarks_per_keyframe: int = 100
+    max_landmark_span_s: float = 0.0
     outlier_reproj_px: float = 5.0
     outlier_min_depth_m: float = 0.05
     removed_prior_sigma_m: float = 1.0
@@ -248,6 +255,8 @@ class VisualConfig:
                  self.max_landmarks_per_keyframe)
         _positive(self, "backend.visual", "pixel_sigma_px", "robust_k", "max_row_diff_px", "outlier_reproj_px",
                   "removed_prior_sigma_m")
+        _require(self.max_landmark_span_s >= 0, "backend.visual.max_landmark_span_s", "must be >= 0",
+                 self.max_landmark_span_s)
         _require(self.outlier_min_depth_m >= 0, "backend.visual.outlier_min_depth_m", "must be >= 0",
                  self.outlier_min_depth_m)
 
@@ -294,6 +303,9 @@ class TimeOffsetConfig:
         estimate: estimate it online from the frontend's rotations against the gyro.
         window_s: frame pairs used per solution (the most recent) [s].
         update_interval_s: solve this often [s of data].
+        max_update_interval_s: once a solution agrees with the applied offset (sigma below ``max_sigma_s``,
+            nothing to change), the next one comes twice as late, up to this [s of data] (never below
+            ``update_interval_s``); a change or an uncertain solution goes back to ``update_interval_s``.
         min_pairs: frame pairs with a visual rotation needed before a solution.
         max_sigma_s: apply an estimate only when its standard deviation is below this [s].
         min_change_s: change the applied offset only by more than ``max(min_change_s, 3 sigma)`` [s].
@@ -306,6 +318,7 @@ class TimeOffsetConfig:
     estimate: bool = True
     window_s: float = 30.0
     update_interval_s: float = 1.0
+    max_update_interval_s: float = 8.0
     min_pairs: int = 40
     max_sigma_s: float = 0.001
     min_change_s: float = 0.001
@@ -313,8 +326,8 @@ class TimeOffsetConfig:
     replay_s: float = 10.0
 
     def __post_init__(self) -> None:
-        _positive(self, "backend.time_offset", "window_s", "update_interval_s", "max_sigma_s", "min_change_s",
-                  "max_abs_s")
+        _positive(self, "backend.time_offset", "window_s", "update_interval_s", "max_update_interval_s",
+                  "max_sigma_s", "min_change_s", "max_abs_s")
         _require(self.replay_s >= 0, "backend.time_offset.replay_s", "must be >= 0", self.replay_s)
         _require(self.min_pairs >= 10, "backend.time_offset.min_pairs", "must be >= 10", self.min_pairs)
         _require(abs(self.initial_s) <= self.max_abs_s, "backend.time_offset.initial_s", "must be within max_abs_s",

@@ -86,8 +86,8 @@ def interpolate_keyframes(known: dict[int, np.ndarray], t_ns: list[int]) -> list
 class KeyframeCovariances:
     """Marginal ``Pose3`` covariances of keyframes from the smoothing window, amortised.
 
-    One marginal costs about two keyframe updates (iSAM2 marginalises the clique that holds the pose, and the
-    newest cliques are large: they hold the landmarks), so after every ``every``-th update only the *oldest*
+    One marginal costs about half a keyframe update (one elimination of the linearised window,
+    :meth:`vio.backend.window.FixedLagWindow.marginal_covariance`), so after every ``every``-th update only the *oldest*
     keyframe still in the window gets one: a keyframe leaves the window after the update in which it is the
     oldest, so this is its smoothed marginal at (about) its last update, the information its final pose was
     estimated with. Keyframes in between are interpolated (:func:`interpolate_keyframes`); at the end of a run

@@ -84,6 +84,8 @@ class FrameRecord:
         T_base_B: (4, 4) pose relative to the base keyframe found by vision (a frame in an IMU gap), or None.
         cov_terms: with ``T_W_B``, the (G, Q) that carry the base keyframe's covariance to this frame
             (:func:`vio.backend.covariance.propagate`).
+        pim: a copy of the running preintegration at this frame (IMU-propagated frames that are not
+            keyframes; dropped with the pieces).
     """
 
     t_ns: int
@@ -93,25 +95,43 @@ class FrameRecord:
     T_W_B: np.ndarray | None = None
     T_base_B: np.ndarray | None = None
     cov_terms: tuple[np.ndarray, np.ndarray] | None = None
+    pim: gtsam.PreintegratedCombinedMeasurements | None = None
+
+
+def _copy_preintegration(pim: gtsam.PreintegratedCombinedMeasurements) -> gtsam.PreintegratedCombinedMeasurements:
+    """A copy of ``pim`` (the Python wrapper has no copy constructor; a factor holds a copy of it)."""
+    return gtsam.CombinedImuFactor(X(0), V(0), X(1), V(1), B(0), B(1), pim).preintegratedMeasurements()
 
 
 class _Repropagation:
-    """Poses of consecutive non-keyframe records: one preintegration per base keyframe, extended frame by frame."""
+    """Poses of non-keyframe records from their base keyframe's current state and bias.
+
+    A record with its copy of the running preintegration is predicted from it (GTSAM's first-order bias
+    correction from the keyframe's bias at the time to its current one, as the IMU factor itself does:
+    integrating the pieces again with the final bias cost two thirds of the frame log's time and moved
+    the poses by < 1e-5 m); without one, its IMU pieces (if any) are integrated, one preintegration per
+    base keyframe, extended frame by frame.
+    """
 
     def __init__(self, params: gtsam.PreintegrationCombinedParams, kfs: list[KeyframeNav]) -> None:
         self.params = params
         self.kfs = kfs
-        self._base: int | None = None
-        self._pim: gtsam.PreintegratedCombinedMeasurements | None = None
+        self._base: int | None = None  # base keyframe of the preintegration extended over pieces
+        self._pim: gtsam.PreintegratedCombinedMeasurements | None = None  # the latest record's preintegration
+        self._base_of_pim: int | None = None
 
     def pose(self, rec: FrameRecord) -> np.ndarray:
         """(4, 4) T_W_B of ``rec`` from its base keyframe's current state and bias."""
         kf = self.kfs[rec.base_kf]
         if rec.T_base_B is not None:
             return kf.T_W_B() @ rec.T_base_B
+        if rec.pim is not None:
+            self._base, self._pim, self._base_of_pim = None, rec.pim, rec.base_kf
+            return rec.pim.predict(kf.nav, kf.bias).pose().matrix()
         if rec.base_kf != self._base:
             self._pim = gtsam.PreintegratedCombinedMeasurements(self.params, kf.bias)
             self._base = rec.base_kf
+        self._base_of_pim = rec.base_kf
         for batch, t0, t1 in rec.pieces:
             integrate_batch(self._pim, batch, t0, t1)
         return self._pim.predict(kf.nav, kf.bias).pose().matrix()
@@ -119,7 +139,7 @@ class _Repropagation:
     def covariance_terms(self, rec: FrameRecord, T_W_B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(G, Q) carrying the base keyframe's covariance to ``rec``, right after :meth:`pose` (a frame posed by
         vision takes its keyframe's covariance unchanged)."""
-        if rec.T_base_B is not None or self._pim is None or rec.base_kf != self._base:
+        if rec.T_base_B is not None or self._pim is None or rec.base_kf != self._base_of_pim:
             return np.eye(6), np.zeros((6, 6))
         R_i = self.kfs[rec.base_kf].T_W_B()[:3, :3]
         return propagation_terms(R_i, T_W_B[:3, :3], np.asarray(self._pim.deltaPij()),
@@ -240,7 +260,12 @@ class FrameLog:
         """Log a frame with the IMU pieces integrated since the previous frame (or, for a frame posed by
         vision, its (4, 4) pose ``T_base_B`` relative to keyframe ``base_kf``)."""
         pieces = self._pieces if T_base_B is None else []
-        self._frames.append(FrameRecord(int(t_ns), base_kf, pieces, is_keyframe=is_keyframe, T_base_B=T_base_B))
+        # every IMU-propagated frame keeps a copy (after a hole the running preintegration stops where its
+        # pieces stop); without a running preintegration there are no pieces either
+        imu_frame = T_base_B is None and not is_keyframe and self._pim is not None
+        pim = _copy_preintegration(self._pim) if imu_frame else None
+        self._frames.append(FrameRecord(int(t_ns), base_kf, pieces, is_keyframe=is_keyframe, T_base_B=T_base_B,
+                                        pim=pim))
         self._next_frame()
 
     def drop_pending(self) -> None:
@@ -263,6 +288,7 @@ class FrameLog:
                 rec.T_W_B = prop.pose(rec)
                 rec.cov_terms = prop.covariance_terms(rec, rec.T_W_B)
             rec.pieces = []
+            rec.pim = None
             i += 1
         self._n_final = i
 

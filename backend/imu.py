@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from vio.types import ImuBatch, ImuNoise
 
@@ -39,6 +38,37 @@ def bias_from_arrays(bias_acc: np.ndarray, bias_gyro: np.ndarray) -> gtsam.imuBi
     return gtsam.imuBias.ConstantBias(np.asarray(bias_acc, float), np.asarray(bias_gyro, float))
 
 
+def _sample_at(t: np.ndarray, x: np.ndarray, t_q: int) -> np.ndarray:
+    """(D,) row of the (N, D) samples ``x`` at stamps (N,) ``t`` [ns] linearly interpolated at ``t_q`` [ns],
+    which lies inside the span (the same arithmetic as ``np.interp`` on times relative to the first stamp)."""
+    i = int(np.searchsorted(t, t_q, side="right")) - 1
+    if i >= len(t) - 1:
+        return x[-1]
+    base = int(t[0])
+    lo, hi, q = float(int(t[i]) - base), float(int(t[i + 1]) - base), float(t_q - base)
+    return x[i] + (q - lo) * ((x[i + 1] - x[i]) / (hi - lo))
+
+
+def _rotate(rotvec: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(M, 3) vectors ``v`` rotated by ``Exp(rotvec)`` row by row: Rodrigues,
+    ``v + a (r x v) + b (r (r.v) - th^2 v)`` with ``a = sin(th)/th``, ``b = (1 - cos(th))/th^2`` (their
+    Taylor series to ``th^4`` while every angle is below 0.05 rad: error below 1e-11)."""
+    th2 = (rotvec * rotvec).sum(axis=1)
+    if th2.max() < 2.5e-3:
+        a = 1.0 - th2 * (1.0 / 6.0 - th2 / 120.0)
+        b = 0.5 - th2 * (1.0 / 24.0 - th2 / 720.0)
+    else:
+        th = np.sqrt(th2)
+        safe = np.where(th < 1e-4, 1.0, th)
+        a = np.where(th < 1e-4, 1.0 - th2 / 6.0, np.sin(safe) / safe)
+        b = np.where(th < 1e-4, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    r0, r1, r2 = rotvec[:, 0], rotvec[:, 1], rotvec[:, 2]
+    v0, v1, v2 = v[:, 0], v[:, 1], v[:, 2]
+    cross = np.stack([r1 * v2 - r2 * v1, r2 * v0 - r0 * v2, r0 * v1 - r1 * v0], axis=1)
+    dot = (rotvec * v).sum(axis=1)
+    return v * (1.0 - b * th2)[:, None] + a[:, None] * cross + (b * dot)[:, None] * rotvec
+
+
 def integrate_batch(pim: gtsam.PreintegratedCombinedMeasurements, batch: ImuBatch,
                     t_start_ns: int | None = None, t_end_ns: int | None = None) -> int:
     """Integrate ``batch`` into ``pim`` over [t_start_ns, t_end_ns] (defaults: the batch span).
@@ -56,22 +86,22 @@ def integrate_batch(pim: gtsam.PreintegratedCombinedMeasurements, batch: ImuBatc
     t1 = int(t[-1]) if t_end_ns is None else int(t_end_ns)
     if t1 <= t0:
         return t0
-    keep = (t > t0) & (t < t1)
-    g0, a0 = batch.interpolate(np.array([max(t0, int(t[0]))]))  # clamps outside the span
-    g1, a1 = batch.interpolate(np.array([min(t1, int(t[-1]))]))
-    ts = np.concatenate([[t0], t[keep], [t1]])
-    gs = np.concatenate([g0, batch.gyro_rad_s[keep], g1])
-    accs = np.concatenate([a0, batch.acc_m_s2[keep], a1])
+    i0 = int(np.searchsorted(t, t0, side="right"))  # samples strictly inside (t0, t1)
+    i1 = int(np.searchsorted(t, t1, side="left"))
+    q0, q1 = max(t0, int(t[0])), min(t1, int(t[-1]))  # the ends clamp to the span
+    ga = np.hstack([batch.gyro_rad_s, batch.acc_m_s2])  # (N, 6): one interpolation for both
+    ts = np.concatenate([[t0], t[i0:i1], [t1]])
+    samples = np.vstack([_sample_at(t, ga, q0), ga[i0:i1], _sample_at(t, ga, q1)])
     dts = np.diff(ts) * 1e-9
-    gm = 0.5 * (gs[:-1] + gs[1:])
-    am = 0.5 * (accs[:-1] + accs[1:])
+    mid = 0.5 * (samples[:-1] + samples[1:])
+    gm, am = mid[:, :3], mid[:, 3:]
     # GTSAM rotates each interval's acceleration with the rotation at its start
     # (first order in omega*dt); pre-rotating the bias-corrected mean acceleration
     # by half the interval's rotation makes the velocity/position update a midpoint rule.
     bias = pim.biasHat()
     b_a, b_g = np.asarray(bias.accelerometer()), np.asarray(bias.gyroscope())
-    am = Rotation.from_rotvec((gm - b_g) * (0.5 * dts[:, None])).apply(am - b_a) + b_a
-    for k in range(len(dts)):
-        if dts[k] > 0:
-            pim.integrateMeasurement(am[k], gm[k], float(dts[k]))
+    am = _rotate((gm - b_g) * (0.5 * dts[:, None]), am - b_a) + b_a
+    for a_k, g_k, dt in zip(am, gm, dts.tolist()):
+        if dt > 0:
+            pim.integrateMeasurement(a_k, g_k, dt)
     return t1

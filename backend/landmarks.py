@@ -12,7 +12,8 @@ marginalised poses break the fixed-lag smoother (their linearisation keeps point
 window has dropped).
 
 Landmarks are stamped with their last observation [s, relative to the first
-keyframe]. After an update, a landmark whose new factors reproject worse than
+keyframe], at most ``max_landmark_span_s`` after their first one when that is set
+(then a long track is cut into several landmarks). After an update, a landmark whose new factors reproject worse than
 ``outlier_reproj_px`` (or lie closer than ``outlier_min_depth_m`` in front of a
 camera) loses all its factors in the next update, a prior of
 ``removed_prior_sigma_m`` keeps its variable determined until it is
@@ -40,9 +41,14 @@ Observation = tuple[int, np.ndarray]  # keyframe, (3,) stereo measurement uL uR 
 AddedFactor = tuple[int, int, np.ndarray]  # landmark number, keyframe, (3,) uL uR v [px]
 
 
+_L_BASE = gtsam.symbol(_LANDMARK_CHR, 0)  # a Symbol key is the character in the top byte, the index below
+_NO_POSITION = np.full(3, np.nan)
+_NO_POSITION.setflags(write=False)
+
+
 def L(n: int) -> int:
     """Landmark key ``l<n>``."""
-    return gtsam.symbol(_LANDMARK_CHR, n)
+    return _L_BASE | n
 
 
 def _pixel_noise(vc: VisualConfig, dim: int = 3) -> gtsam.noiseModel.Base:
@@ -83,6 +89,7 @@ class LandmarkTable:
         self._track_to_lm: dict[int, int] = {}  # track id -> landmark number (active or gone)
         self._lm_track: dict[int, int] = {}  # landmark number -> track id
         self._lm_t: dict[int, float] = {}  # landmark number -> window timestamp = last observation [s]
+        self._lm_first: dict[int, float] = {}  # landmark number -> its first keyframe's time [s]
         self._lm_factors: dict[int, list[int]] = {}  # landmark number -> factor indices in the smoother
         self._lm_pos: dict[int, np.ndarray] = {}  # landmark number -> latest (3,) position in W
         self._pending: dict[int, list[tuple[int, float, np.ndarray]]] = {}  # track -> [(kf, t [s], uL uR v)]
@@ -152,8 +159,8 @@ class LandmarkTable:
         budget = vc.max_landmarks_per_keyframe
         rows_old: list[tuple[int, int]] = []
         rows_new: list[tuple[int, int]] = []
-        for row in np.flatnonzero(ok).tolist():
-            tid = int(obs.track_ids[row])
+        rows = np.flatnonzero(ok)
+        for row, tid in zip(rows.tolist(), obs.track_ids[rows].tolist()):
             if tid in self._bad_tracks:
                 continue
             n = self._track_to_lm.get(tid)
@@ -165,9 +172,9 @@ class LandmarkTable:
             m = meas[row]
             graph.add(self.stereo_factor(X(k), L(n), m))
             added.append((n, k, m))
-            self._lm_t[n] = t_rel
-            stamps[L(n)] = t_rel
+            self._lm_t[n] = stamps[L(n)] = self._stamp(n, t_rel)
         budget -= min(budget, len(rows_old))
+        first: dict[int, list[tuple[int, np.ndarray]]] = {}  # first keyframe -> [(landmark, uL uR v)] to triangulate
         for row, tid in rows_new:
             m = meas[row]
             hist = [h for h in self._pending.get(tid, []) if h[1] >= t_min]
@@ -175,24 +182,31 @@ class LandmarkTable:
             if len(hist) < vc.min_keyframe_observations or budget <= 0:
                 new_pending[tid] = hist
                 continue
-            j0, _, m0 = hist[0]
-            T0 = T_W_B_pred if j0 == k else kf_pose(j0)
-            p_W = self.triangulate_W(m0[None, :], T0)[0]
             n = self._next_lm
             self._next_lm += 1
             self._track_to_lm[tid] = n
             self._lm_track[n] = tid
-            values.insert(L(n), p_W)
+            self._lm_first[n] = hist[0][1]
+            first.setdefault(hist[0][0], []).append((n, hist[0][2]))
             for j, _, mm in hist:
                 graph.add(self.stereo_factor(X(j), L(n), mm))
                 added.append((n, j, mm))
             self._lm_factors[n] = []
-            self._lm_t[n] = t_rel
-            stamps[L(n)] = t_rel
-            self._lm_pos[n] = p_W
+            self._lm_t[n] = stamps[L(n)] = self._stamp(n, t_rel)
             budget -= 1
+        for j0, rows in first.items():  # one triangulation per first keyframe, from its current pose
+            p_W = self.triangulate_W(np.array([m0 for _, m0 in rows]), T_W_B_pred if j0 == k else kf_pose(j0))
+            for (n, _), p in zip(rows, p_W):
+                values.insert(L(n), p)
+                self._lm_pos[n] = p
         self._pending = new_pending
         return added
+
+    def _stamp(self, n: int, t_rel: float) -> float:
+        """Window timestamp [s] of landmark ``n`` observed at ``t_rel``: the observation, at most
+        ``max_landmark_span_s`` after its first one."""
+        span = self.cfg.max_landmark_span_s
+        return t_rel if span <= 0 else min(t_rel, self._lm_first[n] + span)
 
     def take_removals(self) -> list[int]:
         """Factor indices queued for removal (the queue is emptied)."""
@@ -221,7 +235,7 @@ class LandmarkTable:
         ns = np.array([n for n, _, _ in added])
         ks = np.array([j for _, j, _ in added])
         meas = np.array([m for _, _, m in added])
-        P = np.array([self._lm_pos.get(n, np.full(3, np.nan)) for n in ns.tolist()])
+        P = np.array([self._lm_pos.get(n, _NO_POSITION) for n in ns.tolist()])
         T_C_W = {j: np.linalg.inv(kf_pose(j) @ self._T_B_Rl) for j in set(ks.tolist())}
         R = np.array([T_C_W[j][:3, :3] for j in ks.tolist()])
         t = np.array([T_C_W[j][:3, 3] for j in ks.tolist()])
@@ -237,6 +251,7 @@ class LandmarkTable:
                 continue
             self._to_remove.extend(self._lm_factors.pop(n))
             self._lm_t.pop(n, None)
+            self._lm_first.pop(n, None)
             if est.exists(L(n)):  # keeps the variable determined until it is marginalised
                 self._extra_factors.append(gtsam.PriorFactorPoint3(L(n), est.atPoint3(L(n)), self._removed_prior_noise))
             tid = self._lm_track.pop(n, None)
@@ -250,6 +265,7 @@ class LandmarkTable:
         t_min = t_rel - self.lag_s
         for n in [n for n, t in self._lm_t.items() if t < t_min]:
             del self._lm_t[n]
+            self._lm_first.pop(n, None)
             self._lm_factors.pop(n, None)
             tid = self._lm_track.pop(n, None)
             if tid is not None and self._track_to_lm.get(tid) == n:
@@ -261,6 +277,7 @@ class LandmarkTable:
         self._lm_track.clear()
         self._lm_factors.clear()
         self._lm_t.clear()
+        self._lm_first.clear()
         self._pending.clear()
         self._to_remove = []
 
@@ -275,9 +292,10 @@ class LandmarkTable:
         triangulated from its first keyframe (``kf_pose(j)``: that keyframe's (4, 4) pose).
         """
         rows: list[int] = []
-        pts: list[np.ndarray] = []
-        for row in np.flatnonzero(np.isfinite(obs.uv_left).all(axis=1)).tolist():
-            tid = int(obs.track_ids[row])
+        pts: list[np.ndarray | None] = []
+        first: dict[int, list[tuple[int, np.ndarray]]] = {}  # first keyframe -> [(slot in pts, uL uR v)]
+        seen = np.flatnonzero(np.isfinite(obs.uv_left).all(axis=1))
+        for row, tid in zip(seen.tolist(), obs.track_ids[seen].tolist()):
             if tid in self._bad_tracks:
                 continue
             n = self._track_to_lm.get(tid)
@@ -288,8 +306,12 @@ class LandmarkTable:
             hist = self._pending.get(tid)
             if hist:
                 j, _, m = hist[0]
+                first.setdefault(j, []).append((len(pts), m))
                 rows.append(row)
-                pts.append(self.triangulate_W(m[None, :], kf_pose(j))[0])
+                pts.append(None)
+        for j, slots in first.items():  # one triangulation per first keyframe
+            for (i, _), p in zip(slots, self.triangulate_W(np.array([m for _, m in slots]), kf_pose(j))):
+                pts[i] = p
         if not rows:
             return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, bool)
         r = np.asarray(rows, np.int64)

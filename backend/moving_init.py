@@ -1,6 +1,6 @@
 """Moving-start initialisation: stereo-only poses, then gravity / velocity / gyro-bias alignment.
 
-For the first ``keyframes`` keyframes (spanning at least ``min_span_s``):
+Over the newest keyframes (at least ``keyframes`` of them, spanning at least ``min_span_s``):
 
 1. Stereo-only relative poses: tracks seen with valid stereo in consecutive
    keyframes give 3-D point pairs in the rectified left camera; a Kabsch fit
@@ -89,7 +89,10 @@ class MovingInitializer:
     def add_keyframe(self, obs: FrameObservations) -> InitialState | None:
         """Buffer a keyframe; returns the initial state once the alignment succeeds."""
         self._kfs.append(obs)
-        while len(self._kfs) > self.cfg.keyframes:
+        # the newest keyframes that are both enough and long enough: a fixed count alone would
+        # never span min_span_s when keyframes come quickly
+        while (len(self._kfs) > self.cfg.keyframes
+               and (self._kfs[-1].t_ns - self._kfs[1].t_ns) * 1e-9 >= self.cfg.min_span_s):
             self._kfs.pop(0)
         if len(self._kfs) < self.cfg.keyframes:
             self.last_reason = f"moving start: {len(self._kfs)}/{self.cfg.keyframes} keyframes"
@@ -101,11 +104,14 @@ class MovingInitializer:
         t0 = self._kfs[0].t_ns
         self._batches = [b for b in self._batches if b.t_ns[-1] > t0]
         try:
-            return self._align()
+            state = self._align()
         except (np.linalg.LinAlgError, RuntimeError, ValueError, IndexError) as err:
             self.last_reason = f"moving start: alignment failed ({str(err).strip().splitlines()[0][:100]})"
             self._kfs.pop(0)
-            return None
+            state = None
+        if state is None:
+            logger.info("moving-start attempt rejected: %s", self.last_reason)
+        return state
 
     # ------------------------------------------------------------------ steps
     def _visual_poses(self) -> list[np.ndarray] | None:

@@ -37,7 +37,7 @@ from vio.types import LoopConstraint, Trajectory
 from .config import PoseGraphConfig, RobustMode
 
 __all__ = ["PoseGraphConfig", "PoseGraphResult", "RobustMode", "correct_trajectory", "odometry_sigmas",
-           "optimize_pose_graph"]
+           "optimize_pose_graph", "optimize_window"]
 
 
 @dataclass(frozen=True)
@@ -49,12 +49,14 @@ class PoseGraphResult:
         loop_inlier: (M,) bool, per loop (input order): kept by the robust optimiser.
         loop_weight: (M,) float GNC weights (1 inlier, 0 outlier; 1 without GNC).
         ms: optimisation wall time [ms].
+        first_free: the first keyframe the optimisation moved (0: the whole graph; :func:`optimize_window`).
     """
 
     T_map_B: np.ndarray
     loop_inlier: np.ndarray
     loop_weight: np.ndarray
     ms: float
+    first_free: int = 0
 
 
 def X(k: int) -> int:
@@ -126,6 +128,84 @@ def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequ
             w = f.noiseModel().weight(f.unwhitenedError(est)) if hasattr(f.noiseModel(), "weight") else 1.0
             weights[i] = float(np.min(w)) if np.ndim(w) else float(w)
     return PoseGraphResult(out, weights > 0.5, weights, (time.perf_counter() - tic) * 1e3)
+
+
+def optimize_window(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequence[LoopConstraint],
+                    cfg: PoseGraphConfig | None, initial: np.ndarray | None, window: int,
+                    weak_edges: Mapping[int, np.ndarray] | None = None) -> PoseGraphResult:
+    """Online pose graph over the last ``window`` keyframes only; older keyframes stay where ``initial`` has them.
+
+    The keyframes before the window are constants, so each factor that touches one becomes a prior
+    on a window keyframe: the odometry edge into the window a prior on its first keyframe (its mean
+    the older keyframe's pose composed with the VIO relative pose, the edge's sigmas), a loop from an
+    older match keyframe a prior on its query keyframe (``initial[match] @ T_match_query``, the loop's
+    covariance, still an outlier candidate for GNC). Loops among older keyframes only are left out:
+    the caller optimises often enough (``online_min_keyframes`` < ``window``) that their effect is in
+    ``initial``. The cost depends on ``window`` and the loops in it, not on the length of the run.
+
+    The frozen past is an approximation that holds while the loops agree with it. When GNC rejects a
+    loop of the window (a re-entry after a long drift, which the window alone cannot absorb, or a
+    wrong match), the whole graph is solved instead (:func:`optimize_pose_graph`): it may accept the
+    loop by moving older keyframes too, and it gives the next windows a corrected past.
+
+    Args:
+        T_odom_B: (N, 4, 4) VIO keyframe body poses in the odometry frame [m].
+        loops: loop constraints between keyframe indices in [0, N).
+        initial: (N, 4, 4) current map-frame estimates (older keyframes: their last optimised poses).
+        window: keyframes optimised; 0, N <= window or no ``initial``: the whole graph
+            (:func:`optimize_pose_graph`).
+        weak_edges: as in :func:`optimize_pose_graph`.
+    Returns:
+        :class:`PoseGraphResult` with all N poses (older ones copied from ``initial``); loops left out
+        count as inliers (weight 1).
+    """
+    cfg = cfg or PoseGraphConfig()
+    T = np.asarray(T_odom_B, np.float64).reshape(-1, 4, 4)
+    n = len(T)
+    if window <= 0 or initial is None or n <= window:
+        return optimize_pose_graph(T, loops, cfg, initial=initial, weak_edges=weak_edges)
+    tic = time.perf_counter()
+    init = np.asarray(initial, np.float64).reshape(n, 4, 4)
+    s = n - window
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k in range(s, n):
+        values.insert(X(k), gtsam.Pose3(init[k]))
+
+    def sigmas(k: int) -> np.ndarray:
+        return weak_edges[k] if weak_edges and k in weak_edges else odometry_sigmas(T[k], T[k + 1], cfg)
+
+    rel = [np.linalg.inv(T[k]) @ T[k + 1] for k in range(s - 1, n - 1)]
+    graph.add(gtsam.PriorFactorPose3(X(s), gtsam.Pose3(init[s - 1] @ rel[0]),
+                                     gtsam.noiseModel.Diagonal.Sigmas(sigmas(s - 1))))
+    for k in range(s, n - 1):
+        graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), gtsam.Pose3(rel[k - s + 1]),
+                                           gtsam.noiseModel.Diagonal.Sigmas(sigmas(k))))
+    n_known = graph.size()
+    used = [i for i, lc in enumerate(loops) if max(lc.match_kf, lc.query_kf) >= s]
+    for i in used:
+        lc = loops[i]
+        cov = lc.covariance if lc.covariance is not None else np.diag(
+            [cfg.default_loop_rot_var_rad2] * 3 + [cfg.default_loop_trans_var_m2] * 3)
+        noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, np.float64))
+        if cfg.robust is RobustMode.HUBER:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k), noise)
+        a, b, T_ab = lc.match_kf, lc.query_kf, lc.T_match_query
+        if a > b:  # the older keyframe first
+            a, b, T_ab = b, a, np.linalg.inv(T_ab)
+        if a >= s:
+            graph.add(gtsam.BetweenFactorPose3(X(a), X(b), gtsam.Pose3(T_ab), noise))
+        else:
+            graph.add(gtsam.PriorFactorPose3(X(b), gtsam.Pose3(init[a] @ T_ab), noise))
+    weights = np.ones(len(loops))
+    est, w = robust_optimize(graph, values, n_known, cfg, "posegraph (window)", gnc=bool(used))
+    if w is not None:
+        if np.any(w <= 0.5):
+            return optimize_pose_graph(T, loops, cfg, initial=init, weak_edges=weak_edges)
+        weights[used] = w
+    out = init.copy()
+    out[s:] = np.stack([est.atPose3(X(k)).matrix() for k in range(s, n)])
+    return PoseGraphResult(out, weights > 0.5, weights, (time.perf_counter() - tic) * 1e3, s)
 
 
 def robust_optimize(graph, values, n_known: int, cfg: PoseGraphConfig, what: str, gnc: bool = True):

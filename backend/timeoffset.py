@@ -15,7 +15,9 @@ when the IMU clock read ``t_cam + t_d``, so an IMU stamp becomes camera time as 
   sandwich covariance ``H^-1 S H^-1`` (``S``: Newey-West over neighbouring pairs). An estimate is used
   only once its sigma is below ``max_sigma_s`` and it differs from the applied one by more than
   ``max(min_change_s, 3 sigma)``: a synchronised sequence keeps ``t_d = 0`` exactly (bit-identical to
-  the estimation switched off).
+  the estimation switched off). Solutions come every ``update_interval_s`` of data; each one that agrees
+  with the applied offset doubles the wait, up to ``max_update_interval_s`` (a settled offset costs few
+  solves), and any other one brings it back.
   When the first applied estimate comes within ``replay_s`` of the start, the backend is rebuilt and the
   frames so far (their observations and raw IMU, kept until then) are replayed with it (:meth:`replay`):
   the biases, velocities and drift estimated with the wrong offset do not linger. The replayed backend is
@@ -78,6 +80,7 @@ class TimeOffsetEstimator:
         self._pairs: deque[tuple[int, int, np.ndarray]] = deque()  # (t0, t1) camera clock [ns], R_Bprev_Bcur
         self._t_frame: int | None = None
         self._next_solve_ns: int | None = None
+        self._interval_ns = int(self.cfg.update_interval_s * 1e9)  # grows while solutions agree
         self.pairs_used = 0
         # what a replay needs: every frame's observations (no image) and the raw IMU since the start
         self._log: list[FrameObservations] | None = [] if self.cfg.estimate and self.cfg.replay_s > 0 else None
@@ -116,11 +119,14 @@ class TimeOffsetEstimator:
         while self._pairs and self._pairs[0][0] < horizon:
             self._pairs.popleft()
         if self._next_solve_ns is None:
-            self._next_solve_ns = t + int(self.cfg.update_interval_s * 1e9)
+            self._next_solve_ns = t + self._interval_ns
         if t >= self._next_solve_ns:
-            self._next_solve_ns = t + int(self.cfg.update_interval_s * 1e9)
             self._trim_gyro(horizon - int(self.cfg.max_abs_s * 1e9) - 10**8)
-            self._solve_and_apply()
+            settled = self._solve_and_apply()
+            base = int(self.cfg.update_interval_s * 1e9)
+            most = max(int(self.cfg.max_update_interval_s * 1e9), base)
+            self._interval_ns = min(2 * self._interval_ns, most) if settled else base
+            self._next_solve_ns = t + self._interval_ns
 
     # ------------------------------------------------------------------ solution
     def _trim_gyro(self, t_min: int) -> None:
@@ -130,13 +136,15 @@ class TimeOffsetEstimator:
             keep = self._t[0] >= t_min
             self._t, self._w = [self._t[0][keep]], [self._w[0][keep]]
 
-    def _solve_and_apply(self) -> None:
+    def _solve_and_apply(self) -> bool:
+        """Solve and apply a significant change; True when the solution is certain and agrees with the
+        applied offset (the next solve may wait longer)."""
         if len(self._pairs) < self.cfg.min_pairs or not self._t:
-            return
+            return False
         t_g = np.concatenate(self._t)
         w_g = np.concatenate(self._w)
         if len(t_g) < 2:
-            return
+            return False
         pairs = list(self._pairs)
         t0 = np.array([p[0] for p in pairs], np.int64)
         t1 = np.array([p[1] for p in pairs], np.int64)
@@ -147,17 +155,19 @@ class TimeOffsetEstimator:
         self.solve_cpu_s += time.process_time() - tic
         self.solves += 1
         if sol is None:
-            return
+            return False
         td, sigma, bias, used = sol
         self.estimate_s, self.sigma_s, self.bias_gyro, self.pairs_used = td, sigma, bias, used
         if sigma > self.cfg.max_sigma_s:
-            return
-        if abs(td - self.applied_ns * 1e-9) > max(self.cfg.min_change_s, 3.0 * sigma):
-            self.applied_ns = int(round(td * 1e6)) * 1000  # microseconds: stable, deterministic stamps
-            self.changes += 1
-            self.replay_due = self._log is not None
-            logger.info("camera-IMU time offset t_d = %+.3f ms ± %.3f (t_imu = t_cam + t_d; %d frame pairs)",
-                        self.applied_ns * 1e-6, sigma * 1e3, used)
+            return False
+        if abs(td - self.applied_ns * 1e-9) <= max(self.cfg.min_change_s, 3.0 * sigma):
+            return True
+        self.applied_ns = int(round(td * 1e6)) * 1000  # microseconds: stable, deterministic stamps
+        self.changes += 1
+        self.replay_due = self._log is not None
+        logger.info("camera-IMU time offset t_d = %+.3f ms ± %.3f (t_imu = t_cam + t_d; %d frame pairs)",
+                    self.applied_ns * 1e-6, sigma * 1e3, used)
+        return False
 
     def replay(self, backend: "Smoother") -> "Smoother":
         """A new backend that processed every frame so far with the applied offset, or ``backend`` itself

@@ -51,7 +51,9 @@ def main() -> int:
     from vio.datasets.trajectory_io import read_tum
     from vio.eval.align import align
     from vio.eval.config import Alignment, EvalConfig
-    from vio.eval.dense import floor_plan, score_dense_map
+    from scipy.spatial import cKDTree
+
+    from vio.eval.dense import floor_plan, observed_cells, sample_surface, score_dense_map, visible
     from vio.eval.evaluate import associate_trajectories
     from vio.frontend.rectify import Rectifier
     from vio.trajectory import interpolate
@@ -94,21 +96,33 @@ def main() -> int:
         true_labels = floor_plan(np.array(info["room_lo"]), np.array(info["room_hi"]),
                                  [(np.array(b["lo"]), np.array(b["hi"])) for b in info["boxes"]],
                                  g.origin_xy_m, g.resolution_m, g.labels.shape, g.band_m)
-        score = score_dense_map(res.vertices, tri, T_W_C=T_true, K=K, size=(cam.width, cam.height),
+        size = (cam.width, cam.height)
+        T_LR = np.eye(4)
+        T_LR[0, 3] = cam.baseline_m  # rectified right camera in the rectified left one
+        obs = observed_cells(true_labels, g.origin_xy_m, g.resolution_m, g.band_m, tri, T_true, K, size,
+                             (cfg.stereo.min_depth_m, cfg.free_max_depth_m), T_C_C1=T_LR)
+        score = score_dense_map(res.vertices, tri, T_W_C=T_true, K=K, size=size,
                                 depth_range_m=(cfg.stereo.min_depth_m, cfg.integrate_max_depth_m),
-                                grid_labels=g.labels, true_labels=true_labels, tolerance_m=2 * cfg.voxel_m)
-        rows[name] = score.as_dict() | {k: res.stats[k] for k in (
+                                grid_labels=g.labels, true_labels=true_labels, tolerance_m=2 * cfg.voxel_m,
+                                T_C_C1=T_LR, observed=obs)
+        # the same completeness with a point counted seen when the left camera alone sees it
+        pts = sample_surface(tri, 20000, np.random.default_rng(0))
+        left = visible(pts, tri, T_true, K, size, cfg.stereo.min_depth_m, cfg.integrate_max_depth_m)
+        near = cKDTree(res.vertices).query(pts[left], distance_upper_bound=2 * cfg.voxel_m)[0]
+        rows[name] = score.as_dict() | {"completeness_left_only": float(np.isfinite(near).mean())} | {
+            k: res.stats[k] for k in (
             "keyframes_fused", "ms_depth_cpu_per_keyframe", "ms_fusion_cpu_per_keyframe", "ms_fusion_wall_per_keyframe",
             "ms_mesh_cpu", "volume_shape", "blocks_allocated", "floor_z_m")} | {"total_cpu_s": total}
         print(name, json.dumps(rows[name]), flush=True)
     out = {"dataset": str(dataset), "run": str(run_dir), "voxel_m": args.voxel, "device": args.device,
            "ate_alignment": {"R": al.rotation.tolist(), "t": al.translation.tolist()}, "results": rows}
     (args.out / "bench_dense.json").write_text(json.dumps(out, indent=2) + "\n")
-    print(f"{'map':15s} {'mean cm':>8s} {'p95 cm':>7s} {'complete':>8s} {'free IoU':>8s} {'occ P/R':>11s} "
-          f"{'fuse ms':>8s} {'depth ms':>8s}")
+    print(f"{'map':15s} {'mean cm':>8s} {'p95 cm':>7s} {'complete':>8s} {'(left)':>6s} {'free IoU':>8s} {'(seen)':>6s} "
+          f"{'occ P/R':>11s} {'fuse ms':>8s} {'depth ms':>8s}")
     for name, r in rows.items():
         print(f"{name:15s} {100 * r['mean_distance_m']:8.2f} {100 * r['p95_distance_m']:7.2f} {r['completeness']:8.3f} "
-              f"{r['free_iou']:8.3f} {r['occupied_precision']:5.2f}/{r['occupied_recall']:4.2f} "
+              f"{r['completeness_left_only']:6.3f} {r['free_iou']:8.3f} {r['free_iou_observed']:6.3f} "
+              f"{r['occupied_precision']:5.2f}/{r['occupied_recall']:4.2f} "
               f"{r['ms_fusion_cpu_per_keyframe']:8.1f} {r['ms_depth_cpu_per_keyframe']:8.1f}")
     return 0
 

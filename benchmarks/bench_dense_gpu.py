@@ -56,7 +56,8 @@ def _fuse(xp, inp: dict, depth: np.ndarray, events: bool) -> tuple[object, objec
         else:
             c0 = time.process_time()
         d = xp.asarray(z)
-        tsdf_update(xp, tsdf, weight, origin, vox, d, inp["K"], np.linalg.inv(T), trunc, float(inp["depth_max_m"]))
+        tsdf_update(xp, tsdf, weight, origin, vox, d, inp["K"], np.linalg.inv(T), trunc, float(inp["depth_max_m"]),
+                    float(inp.get("near_depth_m", 0.0)), float(inp.get("near_weight", 1.0)))
         if events:
             e1.record()
         else:
@@ -72,6 +73,27 @@ def _fuse(xp, inp: dict, depth: np.ndarray, events: bool) -> tuple[object, objec
             ms_tsdf.append(1e3 * (c1 - c0))
             ms_all.append(1e3 * (c2 - c0))
     return tsdf, weight, hits, ms_tsdf, ms_all
+
+
+def _mesh_agreement(gpu_v: np.ndarray, cpu_v: np.ndarray, voxel_m: float) -> dict:
+    """Nearest-vertex distances [m] between the GPU (scikit-image) and CPU (Open3D) meshes, both ways.
+
+    Both meshes have about one vertex per voxel edge crossed by the surface, so a surface within one
+    voxel of the other mesh puts its vertices within about one voxel of the other's vertices."""
+    from scipy.spatial import cKDTree
+
+    if len(gpu_v) == 0 or len(cpu_v) == 0:
+        return {}
+    d_gc = cKDTree(cpu_v).query(gpu_v)[0]
+    d_cg = cKDTree(gpu_v).query(cpu_v)[0]
+    return {
+        "mesh_gpu_to_cpu_median_m": float(np.median(d_gc)),
+        "mesh_gpu_to_cpu_p95_m": float(np.percentile(d_gc, 95)),
+        "mesh_gpu_within_1_voxel_of_cpu": float(np.mean(d_gc <= voxel_m)),
+        "mesh_cpu_to_gpu_median_m": float(np.median(d_cg)),
+        "mesh_cpu_to_gpu_p95_m": float(np.percentile(d_cg, 95)),
+        "mesh_cpu_within_1_voxel_of_gpu": float(np.mean(d_cg <= voxel_m)),
+    }
 
 
 def main() -> int:
@@ -101,14 +123,16 @@ def main() -> int:
     c0 = time.perf_counter()
     verts = np.zeros((0, 3))
     if marching_cubes is not None:
-        verts, _, _, _ = marching_cubes(t_host, 0.0, mask=w_host >= 2.0)
+        verts, _, _, _ = marching_cubes(t_host, 0.0, mask=w_host >= float(inp.get("mesh_min_weight", 2.0)))
         verts = (verts + inp["origin"]) * float(inp["voxel_m"])
     ms_mc = 1e3 * (time.perf_counter() - c0)
+    agree = _mesh_agreement(verts, ref["vertices"], float(inp["voxel_m"]))
     # the array TSDF through the wiring layer's CuPy backend, on a few keyframes, equals the kernel loop
     from vio.dense.config import DenseConfig
     from vio.dense.mapping import _ArrayBackend
 
-    cfg = DenseConfig(voxel_m=float(inp["voxel_m"]))
+    cfg = DenseConfig(voxel_m=float(inp["voxel_m"]), integrate_max_depth_m=float(inp["depth_max_m"]),
+                      near_depth_m=float(inp.get("near_depth_m", 3.0)), near_weight=int(inp.get("near_weight", 1)))
     be = _ArrayBackend(cp, inp["origin"], tuple(int(n) for n in inp["shape"]), cfg)
     for z, T in zip(depth[:5], inp["T_W_C"][:5]):
         be.integrate(z, inp["K"], T)
@@ -137,6 +161,8 @@ def main() -> int:
         "gpu_mesh_vertices_skimage": int(len(verts)),
         "ms_marching_cubes_skimage": ms_mc,
         "wiring_backend_equals_kernel_loop": wiring_ok,
+        "cupy_version": cp.__version__,
+        **agree,
     }
     np.savez_compressed(out / "gpu_result.npz", vertices=verts.astype(np.float32), tsdf_band=t_band, weight_band=w_band)
     (out / "gpu_timing.json").write_text(json.dumps(res, indent=2) + "\n")

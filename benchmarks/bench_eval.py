@@ -132,6 +132,11 @@ def _best_process(cmd: list[str], repeat: int) -> tuple[float, float]:
     return min(walls), min(cpus)
 
 
+def _load() -> str:
+    """The 1-minute load average: the machine may be shared, and load inflates even CPU time."""
+    return f"(load {os.getloadavg()[0]:.1f})"
+
+
 def processes(n: int, repeat: int, run_dir: Path | None) -> None:
     """Readers and whole processes, as a user runs them (see the module docstring)."""
     from vio.datasets.trajectory_io import read_euroc_csv, read_kitti, read_tum, write_euroc_csv, write_kitti, write_tum
@@ -150,7 +155,7 @@ def processes(n: int, repeat: int, run_dir: Path | None) -> None:
                          ("KITTI", lambda: read_kitti(d / "gt.kitti")),
                          ("KITTI + times", lambda: read_kitti(d / "gt.kitti", d / "times.txt"))]:
             w, c = _best(fn, repeat)
-            print(f"read {name:<20} {n:6d} poses   {w:7.3f} / {c:7.3f}")
+            print(f"read {name:<20} {n:6d} poses   {w:7.3f} / {c:7.3f}   {_load()}")
         gt_s, est_s = str(d / "gt.txt"), str(d / "est.txt")
         cmd = [vio_cmd, "-q", "eval", "--gt", gt_s, "--est", est_s, "--align", "se3", "--delta", "1", "--delta-unit",
                "m", "--no-plots", "--out", str(d / "rep")]
@@ -160,11 +165,11 @@ def processes(n: int, repeat: int, run_dir: Path | None) -> None:
         evo_r = _best_process([rpe, "tum", gt_s, est_s, "-a", "--delta", "1", "--delta_unit", "m",
                                "--pairs_from_reference"], repeat)
         evo_w, evo_c = evo_a[0] + evo_r[0], evo_a[1] + evo_r[1]
-        print(f"vio eval --no-plots      {n:6d} poses   {ours[0]:7.3f} / {ours[1]:7.3f}   (+ 5 segment lengths)")
-        print(f"  ... --no-segments      {n:6d} poses   {bare[0]:7.3f} / {bare[1]:7.3f}")
+        print(f"vio eval --no-plots      {n:6d} poses   {ours[0]:7.3f} / {ours[1]:7.3f}   (+ 5 segment lengths) {_load()}")
+        print(f"  ... --no-segments      {n:6d} poses   {bare[0]:7.3f} / {bare[1]:7.3f}   {_load()}")
         print(f"evo_ape + evo_rpe        {n:6d} poses   {evo_w:7.3f} / {evo_c:7.3f}   "
               f"(evo / vio: wall {evo_w / ours[0]:.1f}x, CPU {evo_c / ours[1]:.1f}x; "
-              f"without segments {evo_w / bare[0]:.1f}x, {evo_c / bare[1]:.1f}x)")
+              f"without segments {evo_w / bare[0]:.1f}x, {evo_c / bare[1]:.1f}x) {_load()}")
         if run_dir is not None:
             stats = json.loads((run_dir / "stats.json").read_text())
             gt_csv = Path(stats["dataset"]) / "mav0" / "state_groundtruth_estimate0" / "data.csv"
@@ -175,9 +180,9 @@ def processes(n: int, repeat: int, run_dir: Path | None) -> None:
                                ("evo_rpe euroc -a", [rpe, "euroc", str(gt_csv), str(run_dir / "trajectory.txt"), "-a",
                                                      "--delta", "1", "--delta_unit", "m", "--pairs_from_reference"])]:
                 w, c = _best_process(cmd, repeat)
-                print(f"{label:<24} {n_run:6d} poses   {w:7.3f} / {c:7.3f}")
+                print(f"{label:<24} {n_run:6d} poses   {w:7.3f} / {c:7.3f}   {_load()}")
     w, c = _best_process([vio_cmd, "--help"], repeat)
-    print(f"vio --help                             {w:7.3f} / {c:7.3f}")
+    print(f"vio --help                             {w:7.3f} / {c:7.3f}   {_load()}")
 
 
 def main() -> None:

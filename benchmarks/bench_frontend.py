@@ -99,6 +99,7 @@ def euroc_frames(root: Path, n: int) -> tuple[StereoRig, list[StereoFrame], list
     frames, gyro = [], []
     t0 = time.thread_time()
     for _, (f, imu) in zip(range(n), seq.frames_with_imu()):
+        f.decode_right()  # decoded here (deferred otherwise), so the tracker's stages exclude decoding
         frames.append(f)
         gyro.append(None if imu is None else integrate_gyro(imu, None))
     return seq.rig, frames, gyro, (time.thread_time() - t0) * 1e3 / max(len(frames), 1)

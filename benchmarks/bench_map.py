@@ -1,8 +1,10 @@
 """Map benchmark: map one session, localise a second one in it; refusal of another room; load speed and size.
 
-``python benchmarks/bench_map.py [--seconds 60] [--semi-real] [--out bench_map]``
+``python benchmarks/bench_map.py [--seconds 60] [--semi-real] [--config FILE] [--out bench_map]``
 
-Pairs (rendered once and cached in ``vio.sequences.cache_dir()``):
+The pair's three runs (A, B in A's map, B alone) and their evaluation are :func:`vio.mappair.run_pair`,
+which ``vio bench map-synth-pair`` / ``map-semireal-pair`` also run; this script adds the other room,
+``--update-map`` and the load benchmark. Pairs (rendered once and cached in ``vio.sequences.cache_dir()``):
 
 * synthetic: two ``vio synth --scene-seed 2001`` flights through the same room (session A
   ``--seed 0``, session B ``--seed 1``: another path, other noise, starting elsewhere), in one
@@ -17,8 +19,7 @@ map (B's own accuracy); ``vio run OTHER --map A`` (must not relocalise, and fail
 ``--require-map``); ``vio run B --map A --update-map`` (the merged map's size). ATE: RMSE after
 SE(3) alignment; "B in A's map" applies the alignment of A onto its ground truth to B, fitting
 nothing on B (``vio eval B --align-from A``). Targets: B relocalised within 1 s of its first
-estimate (the first keyframe: the static initialisation needs 1 s of standstill first),
-that ATE <= 1.5 cm and <= ATE(A) + ATE(B alone).
+frame (and of its first estimate), that ATE <= 1.5 cm and <= ATE(A) + ATE(B alone).
 
 Map load time: a map of ``--load-minutes`` (10) minutes is synthesised by repeating A's keyframes
 (A's keyframe rate, descriptors and all), saved, and loaded (``load_map``, best of 3; CPU time
@@ -35,48 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vio.datasets.euroc import open_euroc
-from vio.datasets.synthetic import GENERATOR_VERSION, SynthConfig, generate
 from vio.datasets.trajectory_io import read_tum
-from vio.eval.config import Alignment, EvalConfig
-from vio.eval.evaluate import alignment_of, evaluate
+from vio.mappair import OTHER_SCENE, MapPair, run_pair, session, vio_run
 from vio.mapstore import ARRAYS, VioMap, load_map, save_map
-from vio.maprun import MapOptions, NotLocalisedError
-from vio.runner import run_dataset
-from vio.sequences import cache_dir, find_shared, v101_paths
-
-SCENE, OTHER_SCENE = 2001, 2002
-
-
-def session(seconds: float, seed: int, scene_seed: int, semi_start_s: float | None = None,
-            shared: Path | None = None) -> Path:
-    """A cached session: synthetic (``seed``) or semi-real V1_01 from ``semi_start_s``."""
-    if semi_start_s is None:
-        name = f"mapbench-synth-{seconds:g}s-seed{seed}-scene{scene_seed}-gen{GENERATOR_VERSION}"
-        cfg = SynthConfig(seconds=seconds, seed=seed, scene_seed=scene_seed)
-    else:
-        gt, imu = v101_paths(find_shared(shared))
-        name = f"mapbench-semireal-{seconds:g}s-start{semi_start_s:g}-scene{scene_seed}-gen{GENERATOR_VERSION}"
-        cfg = SynthConfig(seconds=seconds, seed=seed, scene_seed=scene_seed, start_s=semi_start_s,
-                          trajectory_tum=str(gt), imu_csv=str(imu))
-    folder = cache_dir() / name
-    if not (folder / "mav0" / "cam0" / "data.csv").is_file():
-        print(f"[bench_map] rendering {name}", flush=True)
-        generate(folder, cfg)
-    return folder
-
-
-def run(dataset: Path, out: Path, **map_kw) -> tuple[Path, float]:
-    """``vio run`` (library call); returns (run folder, CPU seconds of the whole process)."""
-    cpu = time.process_time()
-    run_dataset(dataset, out, show_progress=False, map_options=MapOptions(**map_kw) if map_kw else None)
-    return out, time.process_time() - cpu
-
-
-def ate(gt_ds: Path, run_dir: Path, alignment=None) -> float:
-    cfg = EvalConfig(align=Alignment.SE3)
-    res = evaluate(open_euroc(gt_ds).ground_truth, read_tum(run_dir / "trajectory.txt"), cfg, alignment=alignment)
-    return float(res.ate_stats()["rmse"])
 
 
 def load_benchmark(a_map: VioMap, minutes: float, folder: Path, first_t_ns: int) -> dict:
@@ -117,60 +79,44 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each session [s]")
     ap.add_argument("--semi-real", action="store_true", help="the V1_01 pair instead of the synthetic one")
     ap.add_argument("--shared", type=Path, default=None, help="shared data folder (semi-real)")
+    ap.add_argument("--config", type=Path, default=None, help="YAML overrides for every run")
     ap.add_argument("--load-minutes", type=float, default=10.0)
     ap.add_argument("--out", type=Path, default=Path("bench_map"))
     args = ap.parse_args()
-    s = args.seconds
-    if args.semi_real:
-        a_ds = session(s, 0, SCENE, 0.0, args.shared)
-        b_ds = session(s, 0, SCENE, s, args.shared)
-    else:
-        a_ds, b_ds = session(s, 0, SCENE), session(s, 1, SCENE)
-    other_ds = session(s / 2, 3, OTHER_SCENE)
+    pair = MapPair("map-semireal-pair" if args.semi_real else "map-synth-pair", args.semi_real, args.seconds)
     out = args.out / ("semireal" if args.semi_real else "synth")
     out.mkdir(parents=True, exist_ok=True)
-    rows: dict = {"seconds": s, "semi_real": args.semi_real, "A": str(a_ds), "B": str(b_ds), "other": str(other_ds)}
-
-    a_run, rows["A_cpu_s"] = run(a_ds, out / "A")
-    b_run, rows["B_map_cpu_s"] = run(b_ds, out / "B_in_A", path=a_run)
-    b_alone, rows["B_alone_cpu_s"] = run(b_ds, out / "B_alone")
-    al = alignment_of(open_euroc(a_ds).ground_truth, read_tum(a_run / "trajectory.txt"), EvalConfig(align=Alignment.SE3))
-    rows["ate_A_m"] = ate(a_ds, a_run)
-    rows["ate_B_alone_m"] = ate(b_ds, b_alone)
-    rows["ate_B_in_A_with_A_alignment_m"] = ate(b_ds, b_run, al)
-    rows["ate_B_in_A_own_fit_m"] = ate(b_ds, b_run)
-    rows["ate_B_odometry_with_A_alignment_m"] = float(evaluate(
-        open_euroc(b_ds).ground_truth, read_tum(b_run / "trajectory_odom.txt"), EvalConfig(align=Alignment.SE3),
-        alignment=al).ate_stats()["rmse"])
-    st = json.loads((b_run / "stats.json").read_text())
-    m = st["map"]
-    rows["B_relocalised"] = m["relocalised"]
-    rows["B_relocalisation"] = m["relocalisation"]
-    rows["B_map_matches"] = m["matches_accepted"]
-    rows["B_map_keyframes_used"] = m["map_keyframes_used"]
-    rows["B_map_query_ms_cpu_per_kf"] = st["loop"]["ms_total_cpu"]
+    cpu = time.process_time()
+    rows = run_pair(pair, out, args.shared, args.config)  # A, B in A's map, B alone (vio.mappair)
+    if "failed" in rows:
+        print(json.dumps(rows, indent=2))
+        return 1
+    a_run = out / "A"
+    m = json.loads((out / "B_in_A" / "stats.json").read_text())["map"]
     a_map = load_map(a_run)
     rows["A_keyframes"] = a_map.num_keyframes
     rows["A_map_bytes_per_keyframe"] = (a_run / "map" / ARRAYS).stat().st_size / a_map.num_keyframes
 
-    o_run, _ = run(other_ds, out / "other_in_A", path=a_run)
-    om = json.loads((o_run / "stats.json").read_text())["map"]
+    other_ds = session(args.seconds / 2, 3, OTHER_SCENE)
+    rows["other"] = str(other_ds)
+    vio_run(other_ds, out / "other_in_A", "--map", str(a_run), config=args.config)
+    om = json.loads((out / "other_in_A" / "stats.json").read_text())["map"]
     rows["other_room_relocalised"] = om["relocalised"]
     rows["other_room_rejections"] = om["recognition"]["rejections"]
-    try:
-        run(other_ds, out / "other_in_A_required", path=a_run, require=True)
-        rows["other_room_require_map"] = "ran (unexpected)"
-    except NotLocalisedError as err:
-        rows["other_room_require_map"] = f"refused: {err}"
+    req = vio_run(other_ds, out / "other_in_A_required", "--map", str(a_run), "--require-map", config=args.config)
+    rows["other_room_require_map"] = (f"refused (exit {req.returncode}): {req.stderr.strip().splitlines()[-1]}"
+                                      if req.returncode else "ran (unexpected)")
 
-    u_run, _ = run(b_ds, out / "B_update", path=a_run, update=True)
-    merged = load_map(u_run)
+    vio_run(Path(rows["B"]), out / "B_update", "--map", str(a_run), "--update-map", config=args.config)
+    merged = load_map(out / "B_update")
     rows["merged_keyframes"] = merged.num_keyframes
     rows["merged_sessions"] = len(merged.sessions)
     rows["load"] = load_benchmark(a_map, args.load_minutes, out / "map_10min", int(read_tum(a_run / "trajectory.txt").t_ns[0]))
+    rows["cpu_s_this_process"] = time.process_time() - cpu  # the runs are child processes: not included
     ok_ate = rows["ate_B_in_A_with_A_alignment_m"] <= min(0.015, rows["ate_A_m"] + rows["ate_B_alone_m"])
-    after = (m["relocalisation"] or {}).get("after_first_keyframe_s")
-    rows["targets"] = {"relocalised_within_1s_of_the_first_estimate": after is not None and after <= 1.0,
+    rel = m["relocalisation"] or {}
+    rows["targets"] = {"relocalised_within_1s_of_the_first_frame": (rel.get("after_start_s") or 99) <= 1.0,
+                       "relocalised_within_1s_of_the_first_estimate": (rel.get("after_first_keyframe_s") or 99) <= 1.0,
                        "ate": bool(ok_ate), "other_room_refused": not om["relocalised"],
                        "load_under_1s": rows["load"]["load_wall_s"] < 1.0}
     (out / "bench_map.json").write_text(json.dumps(rows, indent=2) + "\n")

@@ -79,6 +79,10 @@ def main() -> int:
         "peak_rss_mb": stats.get("peak_rss_mb"), "ate_se3_m": ev["se3"]["ate"]["rmse"],
         "ate_posyaw_m": ev["posyaw"]["ate"]["rmse"], "loops_accepted": stats.get("loop_closures_accepted"),
         "load_before": load_before, "load_after": load_after, "soak": soak,
+        "place_db": (stats.get("loop") or {}).get("place_db"),
+        "posegraph_online_ms": (stats.get("loop") or {}).get("posegraph_online_ms"),
+        "posegraph_final_ms": (stats.get("loop") or {}).get("posegraph_final_ms"),
+        "online_jump_m": (stats.get("loop") or {}).get("online_jump_m"),
     }
     text = format_report(result, samples)
     print(text)
@@ -126,17 +130,34 @@ def format_report(r: dict, samples: list[dict]) -> str:
         f"{f(s.get('cpu_ms_per_frame_last10'), '.2f')}: {f(_pct(s.get('cpu_growth_2nd_to_last10')), '+.1f')} % -> "
         f"time per frame grows: {_yes(s.get('time_grows'))}",
         f"load average (1/5/15 min) before {_load(r['load_before'])}, after {_load(r['load_after'])}",
+    ]
+    if r.get("place_db"):
+        db, pg, jump = r["place_db"], r.get("posegraph_online_ms") or {}, r.get("online_jump_m") or {}
+        lines.append(f"place database: {db['kept']} keyframes kept, culled {db['culled_verified']} (verified match) + "
+                     f"{db['culled_pose']} (pose after a loop); online pose graph (window {db['posegraph_window_kf']} "
+                     f"keyframes): {pg.get('count', 0)} solves, mean {f(pg.get('mean'))} ms, max {f(pg.get('max'))} ms "
+                     f"(wall); final {f(r.get('posegraph_final_ms'))} ms; largest online jump "
+                     f"{f(None if jump.get('max') is None else 100 * jump['max'], '.2f')} cm")
+    lines += [
         "",
-        "| tenth | data time [s] | wall ms/frame | CPU ms/frame | RSS at end [MiB] | keyframes | landmarks in window |",
-        "|---|---|---|---|---|---|---|",
+        "| tenth | data time [s] | wall ms/frame | CPU ms/frame | RSS at end [MiB] | keyframes "
+        "| place-database keyframes | landmarks in window | pose graph CPU ms/frame: solve + states |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     wall, cpu = tenths(samples, "ms_per_frame"), tenths(samples, "cpu_ms_per_frame")
     t_end = samples[-1]["t_s"] if samples else 0.0
+    prev: dict = {}
     for i in range(10):
         end = at_fraction(samples, (i + 1) / 10.0) or {}
+        pg = "n/a"
+        if end.get("posegraph_cpu_ms") is not None and end.get("frame", 0) > prev.get("frame", 0):
+            n = end["frame"] - prev.get("frame", 0)
+            pg = (f"{(end['posegraph_cpu_ms'] - prev.get('posegraph_cpu_ms', 0.0)) / n:.2f} + "
+                  f"{(end['posegraph_states_cpu_ms'] - prev.get('posegraph_states_cpu_ms', 0.0)) / n:.2f}")
+        prev = end
         lines.append(f"| {i + 1} | {f(i * t_end / 10, '.0f')}-{f((i + 1) * t_end / 10, '.0f')} | {f(wall[i], '.2f')} | "
                      f"{f(cpu[i], '.2f')} | {f(end.get('rss_mb'))} | {end.get('keyframes', 'n/a')} | "
-                     f"{end.get('landmarks_in_window', 'n/a')} |")
+                     f"{end.get('place_db_keyframes', 'n/a')} | {end.get('landmarks_in_window', 'n/a')} | {pg} |")
     return "\n".join(lines)
 
 

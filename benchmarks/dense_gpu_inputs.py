@@ -1,6 +1,6 @@
 """Write the inputs of the GPU fusion check (``benchmarks/bench_dense_gpu.py``) for a run.
 
-    python benchmarks/dense_gpu_inputs.py RUN_DIR OUT_DIR [--stride 3] [--voxel 0.05]
+    python benchmarks/dense_gpu_inputs.py RUN_DIR OUT_DIR [--stride 1] [--voxel 0.05]
 
 ``OUT_DIR/inputs.npz``: SGBM depth maps (K, H, W) float16 [m] of every ``stride``-th keyframe,
 their camera poses T_W_C (K, 4, 4), the intrinsics K and the dense config's numbers;
@@ -21,7 +21,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("out_dir", type=Path)
-    ap.add_argument("--stride", type=int, default=3)
+    ap.add_argument("--stride", type=int, default=1)
     ap.add_argument("--voxel", type=float, default=0.05)
     args = ap.parse_args()
 
@@ -53,9 +53,10 @@ def main() -> int:
     np.savez_compressed(args.out_dir / "inputs.npz", depth=depths.astype(np.float16), T_W_C=T_W_C, K=K,
                         origin=origin, shape=np.array(shape), voxel_m=cfg.voxel_m, trunc_m=cfg.trunc_m,
                         depth_max_m=cfg.integrate_max_depth_m, free_max_m=cfg.free_max_depth_m,
-                        ray_stride=cfg.ray_stride_px)
+                        ray_stride=cfg.ray_stride_px, near_depth_m=cfg.near_depth_m, near_weight=cfg.near_weight,
+                        mesh_min_weight=cfg.mesh_min_weight)
     d16 = depths.astype(np.float16).astype(np.float32)  # fuse exactly what the GPU gets
-    o3 = Open3DTSDF(cfg.voxel_m, cfg.trunc_m, cfg.integrate_max_depth_m)
+    o3 = Open3DTSDF(cfg.voxel_m, cfg.trunc_m, cfg.integrate_max_depth_m, cfg.near_depth_m, cfg.near_weight)
     hits = np.zeros(shape, np.int32)
     ms, ms_rays = [], []
     for z, T in zip(d16, T_W_C):

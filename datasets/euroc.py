@@ -172,17 +172,20 @@ class EurocSequence:
         ref = self.rig.left if cam == 0 else self.rig.right
         return load_gray_image(path, (ref.width, ref.height), self.mav0 / f"cam{cam}" / "sensor.yaml")
 
-    def frame(self, index: int) -> StereoFrame:
+    def frame(self, index: int, defer_right: bool = False) -> StereoFrame:
         """Decode paired frame ``index`` (0-based) -> StereoFrame of (H, W) uint8 images.
 
         Raises DatasetError naming the file for a missing, empty, corrupt or
-        unreadable image, or one whose size differs from the calibration.
+        unreadable image, or one whose size differs from the calibration. With
+        ``defer_right`` the right image is decoded (and checked) at its first read.
         """
         n = len(self)
         if not -n <= index < n:
             raise VioError(f"frame index {index} out of range (sequence has {n} frames)")
         index %= n
-        right = None if self.cam_files[1][index] is None else self._load_image(1, index)
+        right = None
+        if self.cam_files[1][index] is not None:
+            right = (lambda: self._load_image(1, index)) if defer_right else self._load_image(1, index)
         return StereoFrame(index, int(self.frame_t_ns[index]), self._load_image(0, index), right)
 
     def index_range(self, start_s: float = 0.0, seconds: float | None = None) -> range:
@@ -201,11 +204,12 @@ class EurocSequence:
 
         Where the IMU has a gap (:attr:`StreamStats.gaps`) or does not reach, nothing is
         interpolated across it: the batch holds only the real samples of the interval
-        (None if there are none), so the estimator sees the hole.
+        (None if there are none), so the estimator sees the hole. The right images are
+        decoded at their first read (the frontend matches stereo on keyframes only).
         """
         gap_ns = imu_gap_threshold_ns(self.imu.t_ns) if self.has_imu else 0.0
         prev: int | None = None
-        for frame in self.frames(start_s, seconds):
+        for frame in (self.frame(i, defer_right=True) for i in self.index_range(start_s, seconds)):
             batch = None if prev is None or not self.has_imu else imu_between(self.imu, prev, frame.t_ns, gap_ns)
             prev = frame.t_ns
             yield frame, batch

@@ -21,17 +21,19 @@ def _png_size(data: bytes) -> tuple[int, int] | None:
 
 
 def _png_problem(data: bytes) -> str | None:
-    """Structural PNG check (chunk lengths, CRCs, IEND) so libpng never sees a broken file."""
+    """Structural PNG check (chunk lengths, CRCs, IEND) so libpng never sees a broken file.
+
+    The chunks are read in place (``memoryview``, no copies): it runs on every decoded image.
+    """
     pos = 8
     n = len(data)
+    view = memoryview(data)
     while pos + 8 <= n:
-        (length,) = struct.unpack(">I", data[pos : pos + 4])
-        ctype = data[pos + 4 : pos + 8]
+        length, ctype = struct.unpack_from(">I4s", data, pos)
         end = pos + 12 + length
         if end > n:
             return f"truncated PNG ({ctype.decode('latin-1')} chunk at byte {pos} needs {end} bytes, file has {n})"
-        (crc,) = struct.unpack(">I", data[end - 4 : end])
-        if zlib.crc32(data[pos + 4 : end - 4]) & 0xFFFFFFFF != crc:
+        if zlib.crc32(view[pos + 4 : end - 4]) != struct.unpack_from(">I", data, end - 4)[0]:
             return f"corrupt PNG (CRC error in {ctype.decode('latin-1')} chunk at byte {pos})"
         if ctype == b"IEND":
             return None

@@ -2,9 +2,12 @@
 
 A block of lines holding only numbers (digits, sign, dot, exponent; blanks or
 commas between them, the same count on every line) is tokenised with a few
-numpy passes over its bytes; the digits of all tokens are then parsed at once
-as integers (dot removed, signs and exponent markers turned into blanks), so a
-token is ``(-1)**neg * mag * 10**(exp - frac)`` exactly. :func:`decimals_to_float`
+numpy passes over its bytes: one for the usual layout (a single blank, tab or
+comma between numbers, no blank lines), where every byte outside a number ends
+a token, a general scan of token starts and ends for any other whitespace.
+The digits of all tokens are then parsed at once as integers (dot removed,
+signs and exponent markers turned into blanks), so a token is
+``(-1)**neg * mag * 10**(exp - frac)`` exactly. :func:`decimals_to_float`
 rounds those to the nearest double, bit for bit what ``float()`` gives; the few
 it cannot prove are left to ``float()``. Anything else in a block (a comment,
 a letter, a malformed number, differing column counts) makes :func:`scan_block`
@@ -17,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vio.exactfloat import two_product_err
+
 __all__ = ["Scan", "decimals_to_float", "scan_block"]
 
 #: Commas, exponent markers and signs become blanks and dots vanish: "-1.5e-3" -> " 15  3", two integers.
@@ -25,7 +30,6 @@ _UINT64_MAX = np.iinfo(np.uint64).max
 _UINT64_SAFE = np.uint64(2**64 - 2**11)  # the largest uint64 whose nearest double converts back
 _POW10_HI = np.array([float(10**k) for k in range(45)])  # 10**k == hi + lo exactly for k <= 44
 _POW10_LO = np.array([float(10**k - int(float(10**k))) for k in range(45)])
-_SPLIT = 134217729.0  # 2**27 + 1, Veltkamp's splitter for exact products
 
 
 @dataclass(frozen=True)
@@ -54,6 +58,100 @@ class Scan:
         return self.data[int(self.start[i, c]):int(self.end[i, c])].decode("ascii")
 
 
+#: 1 for the bytes that end a token or mark one (blank, tab, comma, LF; dot, exponent) and for every byte
+#: that cannot be in a plain number; 0 for digits and signs.
+_EVENTS = bytes(0 if c in b"0123456789+-" else 1 for c in range(256))
+#: The event bytes a regular block may hold (all its other bytes are digits and signs).
+_ALLOWED_EVENTS = np.zeros(256, bool)
+_ALLOWED_EVENTS[list(b" \t,\n.eE")] = True
+
+
+def _scan_regular(data: bytes, counts: tuple[int, ...]) -> tuple[Scan, np.ndarray] | None:
+    """:func:`scan_block` for the usual layout (one blank, tab or comma between tokens, none at line ends,
+    LF endings, no blank lines): every byte that is not part of a number ends a token, so the tokens
+    follow from one pass over the bytes. None for any other layout or a malformed number."""
+    if b"\r" in data:
+        data = data.replace(b"\r\n", b"\n")  # a lone CR stays and is refused below
+    b = np.frombuffer(data, np.uint8)
+    ev = np.flatnonzero(np.frombuffer(data.translate(_EVENTS), bool))  # in byte order
+    byte = b[ev]
+    if not _ALLOWED_EVENTS[byte].all():
+        return None
+    is_end = byte <= 44  # blank, tab, comma, LF
+    ends = ev[is_end]
+    is_nl = byte[is_end] == 10
+    n = len(ends)
+    k = int(np.argmax(is_nl)) + 1  # tokens on the first line
+    if k not in counts or n % k:
+        return None
+    rows = is_nl.reshape(-1, k)
+    if not rows[:, -1].all() or rows[:, :-1].any():
+        return None  # a line with another count of tokens
+    if ends[0] == 0 or (np.diff(ends) < 2).any():
+        return None  # an empty token: separators in a row, at a line end, or a blank line
+    start = np.empty(n, np.int64)
+    start[0] = 0
+    start[1:] = ends[:-1] + 1
+    inner = np.flatnonzero(~is_end)  # dots and exponent markers; the block ends with LF, so an event follows
+    tok = np.cumsum(is_end, dtype=np.int32)[inner]
+    kind, nxt = byte[inner], byte[inner + 1]
+    gap = ev[inner + 1] - ev[inner] - 1  # bytes up to the next mark or end
+    dot = kind == 46
+    ex = ~dot
+    if (nxt == 46).any() or (ex & (nxt > 46)).any():
+        return None  # "1.2.3", "1e5.3", "1e5e3"
+    frac = np.zeros(n, np.int64)
+    frac[tok[dot]] = gap[dot]
+    has_dot = np.zeros(n, bool)
+    has_dot[tok[dot]] = True
+    exp_tok = tok[ex]
+    has_exp = np.zeros(n, bool)
+    has_exp[exp_tok] = True
+    first = b[start]
+    signed = (first == 45) | (first == 43)
+    mant_end = ends.copy()
+    exp_pos = ev[inner[ex]]
+    mant_end[exp_tok] = exp_pos
+    if (mant_end - start - has_dot - signed < 1).any():
+        return None  # no digit before the exponent: ".", "-", "e5"
+    after_e = b[exp_pos + 1]
+    exp_neg = after_e == 45
+    exp_signed = exp_neg | (after_e == 43)
+    if (gap[ex] - exp_signed < 1).any():
+        return None  # "1e", "1e-"
+    if np.count_nonzero(b == 45) + np.count_nonzero(b == 43) != np.count_nonzero(signed) + np.count_nonzero(exp_signed):
+        return None  # a sign inside a number: "5-3", "--5", "5-"
+    try:
+        ints = np.fromstring(data.translate(_TO_INTEGERS, b"."), dtype=np.uint64, sep=" ")
+    except ValueError:
+        return None
+    if len(ints) != n + len(exp_tok):
+        return None
+    return _scan_of(ints, n, k, frac, has_dot, has_exp, exp_neg, first == 45, start, ends, data), np.arange(n // k)
+
+
+def _scan_of(ints, n, k, frac, has_dot, has_exp, exp_neg, neg, start, end, data) -> Scan:
+    """The :class:`Scan` of ``n`` tokens in rows of ``k`` from the integers of their digits (mantissa, then
+    the exponent where ``has_exp``) and the per-token facts found by the scanners."""
+    exp = np.zeros(n, np.int64)
+    wide = np.zeros(n, bool)
+    if has_exp.any():
+        slot = np.arange(n) + np.cumsum(has_exp, dtype=np.int64) - has_exp
+        mag = ints[slot]
+        e = ints[slot[has_exp] + 1]
+        wide[has_exp] = e > 100_000  # keeps exp - frac far from overflow
+        e = np.minimum(e, 100_000).astype(np.int64)
+        exp[has_exp] = np.where(exp_neg, -e, e)
+    else:
+        mag = ints
+    wide |= mag == _UINT64_MAX  # numpy parks an overflow at the maximum
+    shape = (n // k, k)
+    return Scan(
+        mag.reshape(shape), frac.reshape(shape), exp.reshape(shape), neg.reshape(shape),
+        ~(has_dot | has_exp).reshape(shape), wide.reshape(shape), start.reshape(shape), end.reshape(shape), data,
+    )
+
+
 def scan_block(data: bytes, counts: tuple[int, ...]) -> tuple[Scan, np.ndarray] | None:
     """Tokenise an all-numeric block of lines at once: (scan, (N,) 0-based line index of each row).
 
@@ -65,6 +163,9 @@ def scan_block(data: bytes, counts: tuple[int, ...]) -> tuple[Scan, np.ndarray] 
         data += b"\n"
     if not data.isascii():
         return None
+    found = _scan_regular(data, counts)
+    if found is not None:
+        return found
     b = np.frombuffer(data, np.uint8)
     ctrl = np.flatnonzero(b < 32)  # tab, LF and CRLF only: other control bytes split lines or are not text
     code = b[ctrl]
@@ -127,36 +228,7 @@ def scan_block(data: bytes, counts: tuple[int, ...]) -> tuple[Scan, np.ndarray] 
         return None
     if len(ints) != n + len(exp_ev):  # an exponent is the integer after its mantissa
         return None
-    exp = np.zeros(n, np.int64)
-    if len(exp_ev):
-        slot = np.arange(n) + np.cumsum(has_exp.view(np.int8), dtype=np.int64) - has_exp
-        mag = ints[slot]
-        e = ints[slot[has_exp] + 1]
-        wide_e = e > 100_000  # keeps exp - frac far from overflow
-        e = np.minimum(e, 100_000).astype(np.int64)
-        exp[has_exp] = np.where(exp_neg, -e, e)
-    else:
-        mag = ints
-    wide = mag == _UINT64_MAX  # numpy parks an overflow at the maximum
-    if len(exp_ev):
-        wide[has_exp] |= wide_e
-    shape = (n // k, k)
-    scan = Scan(
-        mag.reshape(shape), frac.reshape(shape), exp.reshape(shape), (first == 45).reshape(shape),
-        ~(has_dot | has_exp).reshape(shape), wide.reshape(shape), start.reshape(shape), end.reshape(shape), data,
-    )
-    return scan, data_lines
-
-
-def _two_product_err(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Exact ``a * b - p`` for ``p = fl(a * b)`` (Dekker, no fused multiply-add needed)."""
-    t = _SPLIT * a
-    ah = t - (t - a)
-    al = a - ah
-    t = _SPLIT * b
-    bh = t - (t - b)
-    bl = b - bh
-    return ((ah * bh - p) + ah * bl + al * bh) + al * bl
+    return _scan_of(ints, n, k, frac, has_dot, has_exp, exp_neg, first == 45, start, end, data), data_lines
 
 
 def decimals_to_float(a: np.ndarray, e10: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -167,31 +239,31 @@ def decimals_to_float(a: np.ndarray, e10: np.ndarray) -> tuple[np.ndarray, np.nd
     power of ten (a double-double) is corrected with its remainder and taken only
     where it is provably the nearest double (never within 2**-40 ulp of a tie).
     """
-    out = np.zeros(len(a))
-    todo = np.ones(len(a), bool)
-    exact_a = a < 2**53
-    m = (e10 >= -22) & (e10 <= 0) & (exact_a | (e10 == 0))
-    out[m] = a[m] / _POW10_HI[-e10[m]]
-    todo[m] = False
-    m = (e10 > 0) & (e10 <= 22) & exact_a
-    out[m] = a[m] * _POW10_HI[e10[m]]
-    todo[m] = False
-    m = todo & (e10 < 0) & (e10 >= -44) & (a <= _UINT64_SAFE)
-    if m.any():
-        am = a[m]
-        ph, pl = _POW10_HI[-e10[m]], _POW10_LO[-e10[m]]
-        hi = am.astype(np.float64)
-        lo = (am - hi.astype(np.uint64)).view(np.int64).astype(np.float64)  # hi + lo == am exactly
-        q = hi / ph
+    k = np.clip(-e10, 0, 44)
+    ph = np.take(_POW10_HI, k)
+    hi = a.astype(np.float64)
+    out = hi / ph  # one rounding of exact operands where a < 2**53 and k <= 22 (Clinger); e10 == 0: a rounded
+    todo = (e10 != 0) & ((a >= 2**53) | (k > 22) | (e10 > 0))
+    up = todo & (e10 > 0) & (e10 <= 22) & (a < 2**53)
+    if up.any():
+        out[up] = hi[up] * _POW10_HI[e10[up]]
+        todo[up] = False
+    m = np.flatnonzero(todo & (e10 < 0) & (e10 >= -44) & (a <= _UINT64_SAFE))
+    if len(m):
+        am, hm, km, ph = a[m], hi[m], k[m], ph[m]
+        lo = (am - hm.astype(np.uint64)).view(np.int64).astype(np.float64)  # hm + lo == am exactly
+        q = out[m]
         p1 = q * ph
-        p2 = q * pl
-        r = (hi - p1) - _two_product_err(q, ph, p1) + lo - p2 - _two_product_err(q, pl, p2)  # am - q * 10**k
+        r = (hm - p1) - two_product_err(q, ph, p1) + lo  # am - q * 10**k, where 10**k == ph (k <= 22)
+        if (km > 22).any():
+            pl = np.take(_POW10_LO, km)
+            p2 = q * pl
+            r -= p2 + two_product_err(q, pl, p2)
         c = r / ph  # value - q, to a few 2**-53 ulp(q)
         y = q + c
         d = c - (y - q)  # value - y, as accurately
         below = np.nextafter(y, 0.0)
         ok = np.abs(d) < (0.5 - 2.0**-40) * (y - below)  # the gap below y is the smaller one
-        idx = np.flatnonzero(m)
-        out[idx[ok]] = y[ok]
-        todo[idx[ok]] = False
+        out[m[ok]] = y[ok]
+        todo[m[ok]] = False
     return out, todo

@@ -24,7 +24,6 @@ import re
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
 import numpy as np
@@ -261,6 +260,8 @@ def seconds_to_ns(token: str) -> int:
             if len(frac) <= 9:
                 ns = int(whole or "0") * 1_000_000_000 + int((frac + "000000000")[:9])
                 return -ns if neg else ns
+    from decimal import Decimal, InvalidOperation  # for the rare long or exponent stamps: ~10 ms to import
+
     try:
         d = Decimal(token)
     except InvalidOperation:

@@ -157,8 +157,12 @@ def _rotations_3x3(table: Table, R: np.ndarray) -> np.ndarray:
     """Validate (N, 3, 3) rotation matrices; re-orthonormalise the slightly-off ones."""
     from scipy.spatial.transform import Rotation
 
-    err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(R)
+    cols = R[:, :, 0], R[:, :, 1], R[:, :, 2]
+    # max |RᵀR - I| from the six column dot products, det as the triple product (a batched matmul
+    # and np.linalg.det cost several times more on 100 000 small matrices)
+    err = np.maximum.reduce([np.abs(np.einsum("ij,ij->i", cols[a], cols[b]) - float(a == b))
+                             for a in range(3) for b in range(a, 3)])
+    det = np.einsum("ij,ij->i", np.cross(cols[0], cols[1]), cols[2])
     bad = np.flatnonzero((err > QUAT_ERROR_TOL) | (det <= 0))
     if len(bad):
         k = int(bad[0])

@@ -5,8 +5,9 @@
   depth within the fusion range, not occluded by the true geometry) lying within
   ``tolerance_m`` of a mesh vertex;
 * floor plan: free-space IoU of the 2-D grid against the true free floor area of the height band
-  (inside the room, outside every box reaching into the band, clear of walls), and the
-  precision / recall of occupied cells within one cell of the true walls and box sides.
+  (inside the room, outside every box reaching into the band, clear of walls), over the whole plan
+  and over the part some keyframe saw (unknown is not free: cells nobody saw cannot be mapped),
+  and the precision / recall of occupied cells within one cell of the true walls and box sides.
 
 All inputs are in the ground-truth world frame W (metres); the 2-D labels are -1 unknown,
 0 free, 1 occupied with cell (ix, iy) centred at ``origin_xy + (ix, iy) * resolution``.
@@ -35,6 +36,8 @@ class DenseScore:
     completeness_tolerance_m: float
     visible_samples: int
     free_iou: float
+    free_iou_observed: float  # over the cells some keyframe saw (nan: not computed)
+    observed_cell_fraction: float  # of the known true plan cells
     occupied_precision: float
     occupied_recall: float
 
@@ -107,24 +110,41 @@ def _segment_blocked(c: np.ndarray, p: np.ndarray, tri: np.ndarray, eps: float =
     return hit.any(axis=1)
 
 
-def visible(points: np.ndarray, tri: np.ndarray, T_W_C: np.ndarray, K: np.ndarray, size: tuple[int, int],
-            min_depth_m: float, max_depth_m: float, chunk: int = 2048) -> np.ndarray:
-    """(N,) True where some camera (K, 4, 4) poses ``T_W_C`` (pinhole ``K``, ``size`` = (W, H)) sees the point
-    inside its image with depth in [min_depth_m, max_depth_m] and no true triangle in between."""
-    seen = np.zeros(len(points), bool)
+def _in_view(points: np.ndarray, T: np.ndarray, K: np.ndarray, size: tuple[int, int], min_depth_m: float,
+             max_depth_m: float) -> np.ndarray:
+    """(N,) True where camera ``T`` (4, 4 camera -> world) images the points inside its image in depth range."""
+    pc = (points - T[:3, 3]) @ T[:3, :3]
+    z = pc[:, 2]
     w, h = size
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * pc[:, 0] / z + K[0, 2]
+        v = K[1, 1] * pc[:, 1] / z + K[1, 2]
+    return (z >= min_depth_m) & (z <= max_depth_m) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+
+
+def visible(points: np.ndarray, tri: np.ndarray, T_W_C: np.ndarray, K: np.ndarray, size: tuple[int, int],
+            min_depth_m: float, max_depth_m: float, T_C_C1: np.ndarray | None = None,
+            chunk: int = 2048) -> np.ndarray:
+    """(N,) True where some camera (K, 4, 4) poses ``T_W_C`` (pinhole ``K``, ``size`` = (W, H)) sees the point
+    inside its image with depth in [min_depth_m, max_depth_m] and no true triangle in between.
+
+    With ``T_C_C1`` (4, 4: the second camera of a stereo pair in camera C, same ``K`` and size) the
+    point must also be inside the second image and unoccluded from its centre: a stereo pair measures
+    depth only where both cameras see the surface."""
+    seen = np.zeros(len(points), bool)
     for T in T_W_C:
-        R, c = T[:3, :3], T[:3, 3]
         todo = np.flatnonzero(~seen)
-        pc = (points[todo] - c) @ R
-        z = pc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = K[0, 0] * pc[:, 0] / z + K[0, 2]
-            v = K[1, 1] * pc[:, 1] / z + K[1, 2]
-        cand = todo[(z >= min_depth_m) & (z <= max_depth_m) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)]
+        ok = _in_view(points[todo], T, K, size, min_depth_m, max_depth_m)
+        T1 = None if T_C_C1 is None else T @ T_C_C1
+        if T1 is not None:
+            ok &= _in_view(points[todo], T1, K, size, 0.0, np.inf)
+        cand = todo[ok]
         for s in range(0, len(cand), chunk):
             part = cand[s : s + chunk]
-            seen[part] = ~_segment_blocked(c, points[part], tri)
+            clear = ~_segment_blocked(T[:3, 3], points[part], tri)
+            if T1 is not None:
+                clear &= ~_segment_blocked(T1[:3, 3], points[part], tri)
+            seen[part] = clear
     return seen
 
 
@@ -163,12 +183,32 @@ def floor_plan(room_lo: np.ndarray, room_hi: np.ndarray, boxes: list[tuple[np.nd
     return labels
 
 
+def observed_cells(true_labels: np.ndarray, origin_xy: np.ndarray, resolution_m: float, band_m: tuple[float, float],
+                   tri: np.ndarray, T_W_C: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                   depth_range_m: tuple[float, float], T_C_C1: np.ndarray | None = None) -> np.ndarray:
+    """(nx, ny) True for the known cells (labels >= 0) of ``true_labels`` whose band column some keyframe saw:
+    the cell centre at the band's bottom, middle or top height lies in a camera's view (as in
+    :func:`visible`) within ``depth_range_m``. Cells no keyframe saw cannot be mapped by any system."""
+    ix, iy = np.nonzero(true_labels >= 0)
+    xy = origin_xy + np.stack([ix, iy], axis=1) * resolution_m
+    heights = (band_m[0], 0.5 * (band_m[0] + band_m[1]), band_m[1])
+    pts = np.concatenate([np.column_stack([xy, np.full(len(xy), h)]) for h in heights])
+    seen = visible(pts, tri, T_W_C, K, size, depth_range_m[0], depth_range_m[1], T_C_C1=T_C_C1)
+    out = np.zeros(true_labels.shape, bool)
+    out[ix, iy] = seen.reshape(len(heights), -1).any(axis=0)
+    return out
+
+
 def score_dense_map(vertices: np.ndarray, tri_true: np.ndarray, *, T_W_C: np.ndarray, K: np.ndarray,
                     size: tuple[int, int], depth_range_m: tuple[float, float], grid_labels: np.ndarray,
                     true_labels: np.ndarray, tolerance_m: float, samples: int = 20000,
-                    seed: int = 0) -> DenseScore:
+                    seed: int = 0, T_C_C1: np.ndarray | None = None,
+                    observed: np.ndarray | None = None) -> DenseScore:
     """Score a mesh (V, 3) and a 2-D grid against true triangles (T, 3, 3) and the true floor plan
-    (``true_labels``, same cells as ``grid_labels``); cameras as in :func:`visible`."""
+    (``true_labels``, same cells as ``grid_labels``); cameras as in :func:`visible` (``T_C_C1``: the
+    stereo partner, see there). ``observed`` ((nx, ny) bool, :func:`observed_cells`): the free-space
+    IoU over the observed plan is reported as well (true free cells no keyframe saw leave the union;
+    every cell the grid calls free stays in it)."""
     if len(vertices) == 0:
         raise EvalError("dense score: the mesh has no vertices")
     if grid_labels.shape != true_labels.shape:
@@ -176,15 +216,21 @@ def score_dense_map(vertices: np.ndarray, tri_true: np.ndarray, *, T_W_C: np.nda
     dist = point_triangle_distance(vertices, tri_true)
     rng = np.random.default_rng(seed)
     pts = sample_surface(tri_true, samples, rng)
-    seen = visible(pts, tri_true, T_W_C, K, size, depth_range_m[0], depth_range_m[1])
+    seen = visible(pts, tri_true, T_W_C, K, size, depth_range_m[0], depth_range_m[1], T_C_C1=T_C_C1)
     near, _ = cKDTree(vertices).query(pts[seen], k=1, distance_upper_bound=tolerance_m)
     completeness = float(np.mean(np.isfinite(near))) if seen.any() else 0.0
     est_free, true_free = grid_labels == 0, true_labels == 0
     union = (est_free | true_free).sum()
     free_iou = float((est_free & true_free).sum() / union) if union else 0.0
+    free_iou_observed = float("nan")
+    if observed is not None:
+        union_obs = (est_free | (true_free & observed)).sum()
+        free_iou_observed = float((est_free & true_free).sum() / union_obs) if union_obs else 0.0
     est_occ, true_occ = grid_labels == 1, true_labels == 1
     ring = np.ones((3, 3), bool)
     precision = float((est_occ & binary_dilation(true_occ, ring)).sum() / max(est_occ.sum(), 1))
     recall = float((true_occ & binary_dilation(est_occ, ring)).sum() / max(true_occ.sum(), 1))
     return DenseScore(int(len(vertices)), float(dist.mean()), float(np.median(dist)), float(np.percentile(dist, 95)),
-                      completeness, float(tolerance_m), int(seen.sum()), free_iou, precision, recall)
+                      completeness, float(tolerance_m), int(seen.sum()), free_iou, free_iou_observed,
+                      float(observed.sum() / max((true_labels >= 0).sum(), 1)) if observed is not None
+                      else float("nan"), precision, recall)

@@ -14,7 +14,7 @@ import numpy as np
 from vio.errors import EvalError
 from vio.eval.align import MIN_POSITION_SPREAD_M, AlignmentResult, align
 from vio.eval.config import Alignment, EvalConfig, RpeSpec
-from vio.eval.metrics import ate_errors, relative_errors, rpe_pairs, stats
+from vio.eval.metrics import ate_errors, pose_differences, relative_errors, rpe_pairs, stats
 from vio.eval.segments import SegmentErrors, lengths_from_percent, segment_errors
 from vio.trajectory import associate
 from vio.types import Trajectory
@@ -185,7 +185,8 @@ def evaluate(gt: Trajectory, est: Trajectory, config: EvalConfig | None = None,
               f"{MIN_POSITION_SPREAD_M * 100:g} cm), so the rotation was aligned on the orientations instead")
     ea = alignment.apply(e)
 
-    trans, rot, dp = ate_errors(g, ea)
+    diffs = pose_differences(g, ea)
+    trans, rot, dp = ate_errors(g, ea, diffs)
     rpes = []
     for spec in cfg.rpe:
         i, j = rpe_pairs(g if cfg.pairs_from_reference else ea, spec, cfg.rel_delta_tol)
@@ -193,13 +194,13 @@ def evaluate(gt: Trajectory, est: Trajectory, config: EvalConfig | None = None,
             _warn(f"RPE: delta {spec.label} gives no pose pair in this trajectory; its RPE is n/a (try a smaller --delta)")
             rt = rr = np.zeros(0)
         else:
-            rt, rr = relative_errors(g, ea, i, j)
+            rt, rr = relative_errors(g, ea, i, j, diffs)
         rpes.append(RpeResult(spec, i, j, rt, rr))
 
     lengths = cfg.segments_m
     if cfg.segments_pct is not None:
         lengths = lengths_from_percent(g.path_length_m(), cfg.segments_pct)
-    segs = segment_errors(g, ea, lengths, cfg.segment_tol)
+    segs = segment_errors(g, ea, lengths, cfg.segment_tol, diffs)
     empty = [s.length_m for s in segs if len(s.i) == 0]
     if empty:
         _warn(

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -42,27 +43,80 @@ def stats(errors: np.ndarray) -> dict[str, float] | None:
     }
 
 
-def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+#: Rotations whose ``R Rᵀ`` is this close to I (every entry; quaternion-built ones are within ~2e-16 per
+#: product) pass scipy's orthogonality test, and so does any product of up to four of them or their
+#: transposes: each product or transpose at most triples the deviation, and scipy orthogonalises (by SVD)
+#: only beyond 1e-12, which the ~100x of four factors keeps clear of.
+ORTHONORMAL_TOL = 5e-15
+
+
+def orthonormal(R: np.ndarray) -> bool:
+    """True when every (3, 3) matrix of the (N, 3, 3) stack ``R`` is a rotation to within :data:`ORTHONORMAL_TOL`."""
+    a, b, c, d, e, f, g, h, i = np.asarray(R, dtype=np.float64).reshape(-1, 9).T
+    rows = (a, b, c), (d, e, f), (g, h, i)
+    for k, (x1, y1, z1) in enumerate(rows):  # the six entries of R Rᵀ (a batched matmul is slower)
+        for m, (x2, y2, z2) in enumerate(rows[k:], start=k):
+            dev = x1 * x2 + y1 * y2 + z1 * z2 - float(k == m)
+            if len(dev) and not np.abs(dev).max() <= ORTHONORMAL_TOL:
+                return False
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return bool((det > 0).all())  # +1, not a reflection
+
+
+def rotation_angle_deg(R: np.ndarray, valid: bool = False) -> np.ndarray:
     """Angles [deg] of a (N, 3, 3) stack of rotation matrices (the norm of the log map).
 
     Through scipy's ``Rotation.from_matrix`` as evo does, so slightly
     non-orthonormal inputs (6-digit KITTI files) are projected the same way.
+    ``valid``: the caller knows every matrix passes scipy's orthogonality test
+    (products of at most four :func:`orthonormal` stacks), so scipy's checks,
+    which cost several times the conversion, are skipped; the angles are the same.
     """
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     if len(R) == 0:
         return np.zeros(0)
+    if valid:
+        try:
+            return np.rad2deg(Rotation.from_matrix(R, assume_valid=True).magnitude())
+        except TypeError:  # an older scipy without assume_valid: its checks then run
+            pass
     return np.rad2deg(Rotation.from_matrix(R).magnitude())
 
 
-def ate_errors(gt: Trajectory, est: Trajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-pose absolute errors of matched, aligned trajectories.
+@dataclass(frozen=True)
+class PoseDifferences:
+    """What every relative error of one matched, aligned pair of trajectories shares.
+
+    Attributes:
+        D: (N, 3, 3) ``R_est_k R_gt_kᵀ`` per matched pose, or None when the rotations are not
+            :func:`orthonormal` (then each pair is computed literally, as evo does).
+    """
+
+    D: np.ndarray | None
+
+
+def pose_differences(gt: Trajectory, est: Trajectory) -> PoseDifferences:
+    """The shared part of :func:`relative_errors` for matched, aligned ``gt`` and ``est`` (one batched product)."""
+    if not (orthonormal(gt.R_W_X) and orthonormal(est.R_W_X)):
+        return PoseDifferences(None)
+    return PoseDifferences(est.R_W_X @ np.swapaxes(gt.R_W_X, 1, 2))
+
+
+def ate_errors(
+    gt: Trajectory, est: Trajectory, diffs: PoseDifferences | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-pose absolute errors of matched, aligned trajectories (``diffs``: from :func:`pose_differences`).
 
     Returns:
         ``(trans_m (N,), rot_deg (N,), dp_m (N, 3))`` with ``dp = p_est - p_gt`` in the ground-truth world.
     """
     dp = est.p_W_X - gt.p_W_X
     trans = np.linalg.norm(dp, axis=1)
-    rot = rotation_angle_deg(np.swapaxes(est.R_W_X, 1, 2) @ gt.R_W_X)
+    diffs = diffs if diffs is not None else pose_differences(gt, est)
+    if diffs.D is None:
+        rot = rotation_angle_deg(np.swapaxes(est.R_W_X, 1, 2) @ gt.R_W_X)
+    else:  # evo's R_estᵀ R_gt = R_estᵀ Dᵀ R_est has the angle of D
+        rot = rotation_angle_deg(diffs.D, valid=True)
     return trans, rot, dp
 
 
@@ -128,13 +182,35 @@ def rpe_pairs(traj: Trajectory, spec: RpeSpec, rel_tol: float = 0.1) -> tuple[np
 
 
 def relative_errors(
-    gt: Trajectory, est: Trajectory, i: np.ndarray, j: np.ndarray
+    gt: Trajectory, est: Trajectory, i: np.ndarray, j: np.ndarray, diffs: PoseDifferences | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """RPE per pair: ``E = inv(inv(G_i) G_j) inv(E_i) E_j``.
+
+    With rotations (``R_k`` of G, ``S_k`` of E) and ``D_k = S_k R_kᵀ``: ``t(E) =
+    (R_iᵀ R_j)ᵀ (S_iᵀ Δe - R_iᵀ Δg)`` has the norm of ``D_iᵀ Δe - Δg`` (Δ: position
+    from i to j), and ``R(E) = R_jᵀ D_iᵀ S_j`` is conjugate to ``D_j D_iᵀ``, so it
+    has the same angle; one product per pair instead of four. ``diffs`` (from
+    :func:`pose_differences`) is computed when not given.
 
     Returns:
         ``(trans_m (M,), rot_deg (M,))``.
     """
+    diffs = diffs if diffs is not None else pose_differences(gt, est)
+    if diffs.D is None:
+        return _relative_errors_literal(gt, est, i, j)
+    Di = diffs.D[i]
+    de = est.p_W_X[j] - est.p_W_X[i]
+    v = de[:, 0, None] * Di[:, 0] + de[:, 1, None] * Di[:, 1] + de[:, 2, None] * Di[:, 2]  # D_iᵀ Δe
+    v -= gt.p_W_X[j] - gt.p_W_X[i]
+    trans = np.sqrt(np.einsum("ij,ij->i", v, v))
+    rot = rotation_angle_deg(diffs.D[j] @ np.swapaxes(Di, 1, 2), valid=True)
+    return trans, rot
+
+
+def _relative_errors_literal(
+    gt: Trajectory, est: Trajectory, i: np.ndarray, j: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`relative_errors` term by term, for rotations that are not orthonormal (the identities need them)."""
     Rg_i_T = np.swapaxes(gt.R_W_X[i], 1, 2)
     Re_i_T = np.swapaxes(est.R_W_X[i], 1, 2)
     Rq = Rg_i_T @ gt.R_W_X[j]

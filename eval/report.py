@@ -22,6 +22,7 @@ import numpy as np
 from vio import __version__
 from vio.configtools import to_mapping
 from vio.eval.config import Alignment
+from vio.eval.csvtext import csv_rows, python_rows
 from vio.eval.evaluate import EvalResult
 from vio.eval.metrics import STAT_KEYS, stats
 from vio.fsutil import atomic_output_dir
@@ -169,17 +170,17 @@ def report_dict(res: EvalResult, inputs: dict[str, Any] | None = None, extra: di
 
 
 def per_pose_csv(res: EvalResult) -> str:
-    """``per_pose_errors.csv``: stamps, errors and both positions (aligned estimate) in W_gt."""
-    t = res.gt.t_ns
-    cols = np.column_stack([
-        res.ate_trans_m, res.ate_rot_deg, res.ate_dp_m, res.gt.p_W_X, res.est_aligned.p_W_X,
-    ])
+    """``per_pose_errors.csv``: stamps, errors and both positions (aligned estimate) in W_gt.
+
+    Stamps as int ns and as seconds with 9 decimals; every other value ``%.9f`` (nm, 1e-9 deg).
+    """
+    cols = [res.gt.t_ns, res.gt.t_ns, res.ate_trans_m, res.ate_rot_deg, *res.ate_dp_m.T, *res.gt.p_W_X.T,
+            *res.est_aligned.p_W_X.T, res.est.t_ns]
+    kinds = "ds" + "f" * 11 + "d"
     head = ("t_ns,t_s,trans_err_m,rot_err_deg,err_x_m,err_y_m,err_z_m,"
             "gt_x_m,gt_y_m,gt_z_m,est_x_m,est_y_m,est_z_m,est_t_ns\n")
-    fmt = "%d,%d.%09d," + ",".join(["%.9g"] * cols.shape[1]) + ",%d\n"
-    s, ns = np.divmod(t, 1_000_000_000)
-    columns = [t.tolist(), s.tolist(), ns.tolist(), *cols.T.tolist(), res.est.t_ns.tolist()]
-    return head + "".join(map(fmt.__mod__, zip(*columns)))
+    body = csv_rows(cols, kinds)
+    return head + (body if body is not None else python_rows(cols, kinds))
 
 
 def _f(v: float | None, nd: int = 4) -> str:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vio.eval.metrics import relative_errors
+from vio.eval.metrics import PoseDifferences, relative_errors
 from vio.types import Trajectory
 
 
@@ -67,13 +67,15 @@ def segment_pairs(d: np.ndarray, length_m: float, tol_m: float) -> tuple[np.ndar
     return i[keep], best[keep]
 
 
-def segment_errors(gt: Trajectory, est: Trajectory, lengths_m: tuple[float, ...], tol: float = 0.2) -> list[SegmentErrors]:
-    """Relative errors for each sub-trajectory length of matched, aligned trajectories."""
+def segment_errors(gt: Trajectory, est: Trajectory, lengths_m: tuple[float, ...], tol: float = 0.2,
+                   diffs: PoseDifferences | None = None) -> list[SegmentErrors]:
+    """Relative errors for each sub-trajectory length of matched, aligned trajectories (``diffs``: see
+    :func:`vio.eval.metrics.pose_differences`, computed when needed and not given)."""
     d = accumulated_distance(gt.p_W_X)
     out = []
     for L in lengths_m:
         i, j = segment_pairs(d, float(L), tol * float(L))
-        trans, rot = relative_errors(gt, est, i, j) if len(i) else (np.zeros(0), np.zeros(0))
+        trans, rot = relative_errors(gt, est, i, j, diffs) if len(i) else (np.zeros(0), np.zeros(0))
         out.append(SegmentErrors(float(L), i, j, trans, 100.0 * trans / L, rot / L))
     return out
 

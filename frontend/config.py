@@ -57,6 +57,14 @@ class FrontendConfig:
             prediction seeds it (it then starts about as close to its answer as the forward pass did).
         klt_flow_prediction: start the temporal KLT at the gyro rotation prediction plus the track's last
             parallax flow (its image motion beyond the rotation), not at the rotation prediction alone.
+        klt_tracked_levels: pyramid levels of the temporal KLT for tracks started at that full prediction
+            (gyro and a flow of their own: seen in two frames before). 0 (the base image alone) lands 99 %
+            of them within 0.01 px of the 3-level answer at two thirds of the temporal KLT's cost, but
+            the odometry drifted more on the synthetic benchmarks (ATE without loop closure +20 to +60 %),
+            so the default equals ``klt_levels``: every track on the full pyramid, as before.
+        klt_retry_fraction: with ``klt_tracked_levels`` below ``klt_levels``: when more than this fraction
+            of those tracks fail (a sudden change of motion the prediction missed), the failed ones are
+            tracked again on ``klt_levels``.
         klt_max_iterations, klt_epsilon: KLT termination criteria.
         fb_max_error_px: forward-backward (cur -> prev) round-trip error limit.
         stereo_window_px: KLT window side of the stereo match (odd; 11 left the real EuRoC matches
@@ -124,6 +132,8 @@ class FrontendConfig:
     klt_levels: int = 2
     klt_backward_levels: int = 0
     klt_flow_prediction: bool = True
+    klt_tracked_levels: int = 2
+    klt_retry_fraction: float = 0.2
     stereo_levels: int = 3
     stereo_tracked_levels: int = 1
     klt_max_iterations: int = 10
@@ -164,11 +174,12 @@ class FrontendConfig:
                           "stereo_lr_max_error_px", "stereo_prior_tolerance_px", "ransac_threshold_px",
                           "klt_epsilon", "kf_max_gap_s"), lambda v: v > 0, "> 0")
         require(s, self, ("klt_window_px", "stereo_window_px"), lambda v: v % 2 == 1 and v >= 3, "odd and >= 3")
-        require(s, self, ("klt_levels", "klt_backward_levels", "stereo_levels", "stereo_tracked_levels",
+        require(s, self, ("klt_levels", "klt_backward_levels", "klt_tracked_levels", "stereo_levels",
+                          "stereo_tracked_levels",
                           "gain_min_change",
                           "border_px", "kf_min_gap_frames",
                           "stereo_skip_after_failures"), lambda v: v >= 0, ">= 0")
-        require(s, self, ("redetect_fraction", "kf_min_tracked_fraction", "ransac_confidence"),
+        require(s, self, ("redetect_fraction", "kf_min_tracked_fraction", "ransac_confidence", "klt_retry_fraction"),
                 lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
         require(s, self, ("exposure_jump_ratio",), lambda v: v > 1.0, "> 1")
         require(s, self, ("max_depth_m",), lambda v: v > self.min_depth_m, f"> min_depth_m ({self.min_depth_m})")

@@ -62,8 +62,8 @@ def inside(uv: np.ndarray, width: int, height: int, margin: float = 1.0) -> np.n
 
 
 def track_temporal(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_guess: np.ndarray,
-                   cfg: FrontendConfig, size_wh: tuple[int, int], predicted: bool = False
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                   cfg: FrontendConfig, size_wh: tuple[int, int], predicted: bool = False,
+                   mature: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Track points from the previous to the current (rectified left) image.
 
     Args:
@@ -76,6 +76,11 @@ def track_temporal(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_gues
         predicted: ``uv_guess`` is a motion prediction (gyro); the backward pass then starts at
             the mirrored prediction, which is as close to its answer as the forward start was,
             and runs on ``cfg.klt_backward_levels`` pyramid levels only (cheaper).
+        mature: optional (N,) bool, with ``predicted``: the guess also holds the point's own last
+            image motion (a track seen in two frames before), so it starts within a fraction of a
+            pixel of its answer and is tracked on ``cfg.klt_tracked_levels`` pyramid levels; when
+            more than ``cfg.klt_retry_fraction`` of those fail (a sudden change of motion), the
+            failed ones are tracked again on ``cfg.klt_levels``.
     Returns:
         ((N, 2) float32 current positions [px], (N,) bool: tracked and passed the
         forward-backward check ``|back(forward(p)) - p| < fb_max_error_px``).
@@ -85,11 +90,32 @@ def track_temporal(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_gues
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     uv_prev = np.ascontiguousarray(uv_prev, dtype=np.float32)
     uv_guess = np.asarray(uv_guess, np.float32)
-    uv_cur, ok = _lk(img_prev, img_cur, uv_prev, uv_guess, cfg)
+    fine = np.zeros(n, bool) if mature is None or not predicted else np.asarray(mature, bool)
+    uv_cur, ok = _forward_backward(img_prev, img_cur, uv_prev, uv_guess, cfg, size_wh, predicted, fine)
+    failed = fine & ~ok
+    if failed.any() and failed.sum() > cfg.klt_retry_fraction * fine.sum():
+        uv_cur[failed], ok[failed] = _forward_backward(img_prev, img_cur, uv_prev[failed], uv_guess[failed], cfg,
+                                                       size_wh, predicted, np.zeros(int(failed.sum()), bool))
+    return uv_cur, ok
+
+
+def _forward_backward(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_guess: np.ndarray,
+                      cfg: FrontendConfig, size_wh: tuple[int, int], predicted: bool, fine: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`track_temporal`'s forward pass (``fine`` points on ``klt_tracked_levels``, the others on
+    ``klt_levels``) and its forward-backward check, one KLT call per pyramid depth."""
+    levels = np.where(fine, cfg.klt_tracked_levels, cfg.klt_levels)
+    if (levels == levels[0]).all():
+        uv_cur, ok = _lk(img_prev, img_cur, uv_prev, uv_guess, cfg, levels=int(levels[0]))
+    else:
+        uv_cur, ok = np.zeros_like(uv_prev), np.zeros(len(uv_prev), bool)
+        for lev in np.unique(levels):
+            sel = levels == lev
+            uv_cur[sel], ok[sel] = _lk(img_prev, img_cur, uv_prev[sel], uv_guess[sel], cfg, levels=int(lev))
     # the backward pass starts at the mirrored prediction, not at the answer, so a wrong
     # forward match cannot simply slide back onto uv_prev
-    levels = min(cfg.klt_backward_levels, cfg.klt_levels) if predicted else cfg.klt_levels
-    uv_back, ok_back = _lk(img_cur, img_prev, uv_cur, uv_cur - (uv_guess - uv_prev), cfg, levels=levels)
+    back_levels = min(cfg.klt_backward_levels, cfg.klt_levels) if predicted else cfg.klt_levels
+    uv_back, ok_back = _lk(img_cur, img_prev, uv_cur, uv_cur - (uv_guess - uv_prev), cfg, levels=back_levels)
     fb = np.linalg.norm(uv_back - uv_prev, axis=1)
     ok &= ok_back & (fb < cfg.fb_max_error_px) & inside(uv_cur, *size_wh)
     return uv_cur, ok

@@ -1,39 +1,33 @@
 """Loop detection: appearance-based place recognition + geometric verification (OpenCV + numpy).
 
-At every keyframe :class:`LoopDetector` describes, with upright single-scale ORB
-descriptors in the rectified left image, the frontend's tracks and the
-``extra_corners`` strongest other FAST corners. The tracks are already
-stereo-matched by the frontend, so each one with a right match is a 3-D point
-(``z = fx * b / disparity``) without a second detection or a second stereo
-search (the design of VINS-Mono's loop closer: tracked features carry the 3-D
-points, extra corners widen the appearance). The descriptors become a TF-IDF bag
-of words with the shipped :class:`~vio.frontend.vocabulary.Vocabulary`, which
-queries an inverted index of the earlier keyframes:
+At every keyframe :class:`LoopDetector` describes, with upright single-scale ORB descriptors in the
+rectified left image, the frontend's tracks and the ``extra_corners`` strongest other FAST corners.
+The tracks are already stereo-matched by the frontend, so each one with a right match is a 3-D point
+(``z = fx * b / disparity``) without a second detection or a second stereo search (the design of
+VINS-Mono's loop closer: tracked features carry the 3-D points, extra corners widen the appearance).
+The descriptors become a TF-IDF bag of words with the shipped
+:class:`~vio.frontend.vocabulary.Vocabulary`, which queries an inverted index of the earlier keyframes:
 
-1. candidates: keyframes older than ``min_gap_s`` whose L1 BoW score
-   (DBoW2: ``1 - |v/|v| - w/|w||_1 / 2``) is at least ``min_score`` and at least
-   ``min_relative_score`` times the score of the query against the previous
-   keyframe (the "expected" self-similarity); the best ``max_candidates`` are
-   verified. The pose estimate is never used: recognition is by appearance only.
-2. verification: ratio-test matching of every query descriptor among the
-   candidate's 3-D points, PnP RANSAC (OpenCV's USAC), LM refinement, a minimum
-   inlier count, a minimum image spread of the inliers (grid cells) and a mean
-   reprojection error check; then the reverse direction (candidate pixels vs the
-   query's 3-D points, independent matches and depths) from the inverted pose,
-   and the two relative poses must agree (a pose biased by poor depth on one
-   side rarely does).
-3. temporal consistency: a verified match is accepted as a loop only when the
-   previous ``consistency - 1`` keyframes also verified a match close in time to
-   it (``consistency_window_s``), which suppresses one-off aliasing (repeated
-   texture).
+1. candidates: keyframes older than ``min_gap_s`` whose L1 BoW score (DBoW2: ``1 - |v/|v| - w/|w||_1 / 2``)
+   is at least ``min_score`` and at least ``min_relative_score`` times the score of the query against the
+   previous keyframe (the "expected" self-similarity); the best ``max_candidates`` are verified. The pose
+   estimate is never used: recognition is by appearance only.
+2. verification: ratio-test matching of every query descriptor among the candidate's 3-D points, PnP
+   RANSAC (OpenCV's USAC), LM refinement, a minimum inlier count, a minimum image spread of the inliers
+   (grid cells) and a mean reprojection error check; then the reverse direction (candidate pixels vs the
+   query's 3-D points, independent matches and depths) from the inverted pose, and the two relative
+   poses must agree (a pose biased by poor depth on one side rarely does).
+3. temporal consistency: a verified match is accepted as a loop only when the previous ``consistency - 1``
+   keyframes also verified a match close in time to it (``consistency_window_s``), which suppresses
+   one-off aliasing (repeated texture).
 
-With a saved map (:meth:`LoopDetector.set_map`) each keyframe is also queried against a second
-database (:class:`~vio.frontend.placedb.Database`) holding the map's keyframes, through the same
-three steps (no ``min_gap_s`` across sessions); its result is ``LoopResult.map``. Descriptors:
-:mod:`vio.frontend.orbdesc`; index and per-session state: :mod:`vio.frontend.placedb`.
+With a saved map (:meth:`LoopDetector.set_map`) each keyframe is also queried against a second database
+(:class:`~vio.frontend.placedb.Database`) holding the map's keyframes, through the same three steps (no
+``min_gap_s`` across sessions; :meth:`LoopDetector.query_map` for a frame before the first keyframe); its
+result is ``LoopResult.map``. Descriptors: :mod:`vio.frontend.orbdesc`; index: :mod:`vio.frontend.placedb`.
 
-Frames: ``Rl`` is the rectified left camera, ``B`` the body (IMU);
-``T_B_Rl`` comes from the :class:`~vio.types.RectifiedStereoCamera`.
+Frames: ``Rl`` is the rectified left camera, ``B`` the body (IMU); ``T_B_Rl`` comes from the
+:class:`~vio.types.RectifiedStereoCamera`.
 """
 
 from __future__ import annotations
@@ -48,6 +42,7 @@ import numpy as np
 from vio.configtools import require
 from vio.frontend.orbdesc import describe, extra_corners, make_descriptor
 from vio.frontend.placedb import Database, InvertedIndex, KeyframeFeatures, l1_score
+from vio.frontend.projmatch import MapReuseConfig
 from vio.frontend.vocabulary import DEFAULT_PATH, Vocabulary
 from vio.stats import summarize
 from vio.types import FrameObservations, LoopConstraint, RectifiedStereoCamera
@@ -62,8 +57,7 @@ class LoopConfig:
 
     Attributes:
         enabled: run loop closure at all (``vio run --no-loop-closure`` turns it off).
-        worker_thread: run detection in a worker thread, collected at the next keyframe
-            (``vio.loopclosure``; deterministic).
+        worker_thread: run detection in a worker thread, collected at the next keyframe (deterministic).
         vocabulary: path of the vocabulary ``.npz`` ("" = the shipped one).
         descriptor_patch_px: ORB patch size [px] (pixels closer to the border are not described).
         extra_corners: strongest FAST corners added to the tracks for the bag of words and as
@@ -79,20 +73,19 @@ class LoopConfig:
         min_inlier_cells: minimum occupied cells of a 4 x 4 grid over the query image by the inliers.
         ransac_reprojection_px: PnP RANSAC inlier threshold [px].
         max_mean_reprojection_px: maximum mean inlier reprojection error after refinement [px].
-        max_depth_m: tracks whose stereo depth exceeds this [m] get no 3-D point here (depth error grows
-            with its square); the near limit is the frontend's stereo depth range, which every right
-            pixel of the tracks already satisfies.
+        max_depth_m: tracks whose stereo depth exceeds this [m] get no 3-D point here (depth error grows with
+            its square); the near limit is the frontend's stereo depth range, which every track satisfies.
         consistency: consecutive keyframes that must verify a consistent match (1: no check).
         consistency_window_s: how close in time [s] the matches of consecutive queries must be.
         max_pose_disagreement_m, max_pose_disagreement_deg: maximum disagreement of the forward
             (query pixels vs match points) and reverse PnP poses [m], [deg].
-        min_loop_separation_kf: after an accepted loop, the next this many keyframes accept none
-            (fewer, well-spread loop factors); only the last ``consistency - 1`` of them are
-            queried and verified (to start the consistency chain of the next loop).
+        min_loop_separation_kf: after an accepted loop, the next this many keyframes accept none (fewer,
+            well-spread loop factors); only the last ``consistency - 1`` of them are queried and verified.
         sigma_rot_rad, sigma_trans_m: loop constraint standard deviation at ``min_inliers`` inliers,
             scaled by ``sqrt(min_inliers / inliers)``.
         ransac_max_iterations, ransac_confidence: the forward PnP RANSAC's (OpenCV USAC) iteration cap
             and success probability.
+        reuse: map reuse by projection matching at every keyframe (:mod:`vio.frontend.projmatch`).
     """
 
     enabled: bool = True
@@ -121,6 +114,7 @@ class LoopConfig:
     sigma_trans_m: float = 0.03
     ransac_max_iterations: int = 200
     ransac_confidence: float = 0.999
+    reuse: MapReuseConfig = field(default_factory=MapReuseConfig)
 
     def __post_init__(self) -> None:
         # range checks at construction, as every frontend config: ConfigError naming the key
@@ -213,9 +207,18 @@ class LoopDetector:
             db.kfs[f.kf] = f
         self._map = db
 
+    def query_map(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations) -> LoopResult | None:
+        """The map alone queried with a frame kept nowhere (``kf`` < 0, before the estimator starts)."""
+        return None if self._map is None else self._detect(self.features(kf, t_ns, left, obs), self._map)
+
     def keyframe_features(self) -> list[KeyframeFeatures]:
         """This run's keyframe features, in keyframe order (what a saved map keeps)."""
         return [self._own.kfs[k] for k in sorted(self._own.kfs)]
+
+    def cull(self, kf: int) -> None:
+        """Drop this run's keyframe ``kf`` from the place database (a kept keyframe covers its place);
+        never while :meth:`process` runs."""
+        self._own.remove(kf)
 
     # ------------------------------------------------------------------ features
     def features(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations) -> KeyframeFeatures:

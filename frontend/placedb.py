@@ -34,7 +34,8 @@ class InvertedIndex:
     Entries (word, keyframe, weight) live in arrays sorted by word (looked up with
     ``searchsorted``) plus a short unsorted tail of recent additions, merged into the sorted
     part once it holds ``merge_entries`` entries, so a query costs O(matching entries) and an
-    addition O(1) amortised.
+    addition O(1) amortised. :meth:`discard` drops a keyframe: one not indexed yet is skipped when
+    it is added; an indexed one is hidden from queries and its entries go at the next merge.
     """
 
     def __init__(self, num_words: int, merge_entries: int = 20000) -> None:
@@ -46,21 +47,41 @@ class InvertedIndex:
         self._tail: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._tail_len = 0
         self._n = 0
+        self._skip: set[int] = set()  # discarded before they were added
+        self._hidden: set[int] = set()  # discarded while indexed: entries still in the arrays
+        self._added: set[int] = set()  # every indexed keyframe (what discard must tell apart)
 
     def __len__(self) -> int:
         return self._n
 
     def add(self, kf: int, words: np.ndarray, weights: np.ndarray) -> None:
-        """Index keyframe ``kf``: (M,) word ids and their (M,) weights."""
+        """Index keyframe ``kf``: (M,) word ids and their (M,) weights (ignored if it was discarded)."""
+        if kf in self._skip:
+            self._skip.discard(kf)
+            return
         words = np.asarray(words, np.int64)
+        self._added.add(kf)
         self._tail.append((words, np.full(len(words), kf, np.int64), np.asarray(weights, np.float64)))
         self._tail_len += len(words)
         self._n += 1
         if self._tail_len >= self._merge:
             w, k, x = (np.concatenate([a, *t]) for a, *t in zip((self._w, self._kf, self._x), *self._tail))
+            if self._hidden:
+                keep = ~np.isin(k, np.fromiter(self._hidden, np.int64))
+                w, k, x = w[keep], k[keep], x[keep]
+                self._hidden.clear()
             order = np.argsort(w, kind="stable")
             self._w, self._kf, self._x = w[order], k[order], x[order]
             self._tail, self._tail_len = [], 0
+
+    def discard(self, kf: int) -> None:
+        """Drop keyframe ``kf`` from the index (before or after it was added)."""
+        if kf in self._added:
+            self._added.discard(kf)
+            self._hidden.add(kf)
+            self._n -= 1
+        else:
+            self._skip.add(kf)
 
     def query(self, words: np.ndarray, weights: np.ndarray) -> dict[int, float]:
         """L1 scores in [0, 1] of every indexed keyframe sharing a word with the query."""
@@ -78,6 +99,9 @@ class InvertedIndex:
             hit = dense[tw] != 0
             kfs.append(tk[hit]), wq.append(dense[tw[hit]]), wd.append(tx[hit])
         k, a, b = np.concatenate(kfs), np.concatenate(wq), np.concatenate(wd)
+        if self._hidden:
+            keep = ~np.isin(k, np.fromiter(self._hidden, np.int64))
+            k, a, b = k[keep], a[keep], b[keep]
         if not len(k):
             return {}
         uniq, inv = np.unique(k, return_inverse=True)
@@ -110,6 +134,11 @@ class Database:
     verified: int = 0
     rejected: int = 0
     rejections: dict[str, int] = field(default_factory=dict)
+
+    def remove(self, kf: int) -> None:
+        """Drop keyframe ``kf`` (features and index entries): its place is covered by a kept keyframe."""
+        self.kfs.pop(kf, None)
+        self.index.discard(kf)
 
     def stats(self) -> dict:
         return {"queries_with_candidates": self.candidates, "verified": self.verified, "rejected": self.rejected,

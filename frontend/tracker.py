@@ -45,7 +45,7 @@ from vio.warnings import warn
 from vio.types import (FrameObservations, RectifiedStereoCamera, StereoFrame, StereoRectification, StereoRig,
                        TrackingStatus)
 
-STAGES = ("remap", "klt", "ransac", "detect", "stereo", "keyframe", "total")
+STAGES = ("decode", "remap", "klt", "ransac", "detect", "stereo", "keyframe", "total")  # decode: deferred right images
 T = TypeVar("T")
 
 
@@ -120,12 +120,8 @@ class StereoTracker:
         """
         cfg = self.cfg
         laps = _Laps()
-        mono = frame.right is None  # a left image without its right partner: tracked on the left only
-        if not mono and frame.right.shape != frame.left.shape:
-            raise VioError(f"frontend: left {frame.left.shape} and right {frame.right.shape} images differ in size")
+        mono = not frame.has_right  # a left image without its right partner: tracked on the left only
         left = self._rectifier.check(frame.left)
-        if not mono:
-            self._rectifier.check(frame.right)
         self._left_rect = None
         stats_left = mean_std(left) if cfg.gain_compensation else None
         self._check_exposure(frame.t_ns, stats_left[0] if stats_left is not None else mean_std(left)[0])
@@ -209,7 +205,8 @@ class StereoTracker:
         prev = (self._img_prev if stats_left is None
                 else match_brightness(self._img_prev, stats_left, self.cfg.gain_min_change))
         raw_cur, ok = track_temporal(prev, left, tracks.uv_raw, self._rectifier.to_raw(guess, 0), self.cfg,
-                                     self._size, predicted=R_cur_prev is not None)
+                                     self._size, predicted=R_cur_prev is not None,
+                                     mature=tracks.age >= 1 if self.cfg.klt_flow_prediction else None)
         moved = tracks.keep(ok)
         moved.uv_raw, moved.uv = raw_cur[ok], self._rectifier.to_rect(raw_cur[ok], 0)
         kept = inside(moved.uv, *self._size)
@@ -264,13 +261,14 @@ class StereoTracker:
         """Left -> right KLT of the tracks in the rectified images; this frame becomes the PnP reference.
 
         Returns (N, 2) rectified right pixels [px], NaN where unmatched or not attempted. The images'
-        rectification is clocked as ``remap``.
+        rectification is clocked as ``remap``, the decoding of a deferred right image as ``decode``.
         """
         cfg = self.cfg
         tracks = self._tracks
         if self._left_rect is None:
             self._left_rect = laps.timed("remap", lambda: self.rectify_left(frame.left))
-        right = laps.timed("remap", lambda: self._rectifier.remap(frame.right, 1))
+        raw_right = laps.timed("decode", lambda: self._right_image(frame))
+        right = laps.timed("remap", lambda: self._rectifier.remap(raw_right, 1))
         known = np.isfinite(tracks.disp)
         # new features start at the median disparity of the matched ones, else at the geometric-mean depth
         fallback = float(np.median(tracks.disp[known])) if known.any() else self._disp_nominal
@@ -291,6 +289,13 @@ class StereoTracker:
         tracks.p_ref[matched] = self.camera.backproject(tracks.uv[matched], tracks.disp[matched])
         self._T_prev_ref = np.eye(4)
         return uv_right
+
+    def _right_image(self, frame: StereoFrame) -> np.ndarray:
+        """The frame's raw right image, read (and so decoded, when deferred) only here: stereo frames need it."""
+        right = frame.right
+        if right.shape != frame.left.shape:
+            raise VioError(f"frontend: left {frame.left.shape} and right {right.shape} images differ in size")
+        return self._rectifier.check(right)
 
     def _record(self, ms: tuple[dict[str, float], dict[str, float]], n_tracks: int, n_stereo: int, n_new: int,
                 n_rejected: int, is_keyframe: bool, status: TrackingStatus) -> None:
@@ -373,7 +378,8 @@ class _Laps:
 
     def __init__(self) -> None:
         self.t0 = self.t = (time.perf_counter(), time.thread_time())
-        self.ms: tuple[dict[str, float], dict[str, float]] = ({}, {})  # (wall, cpu)
+        # (wall, cpu); every stage present on every frame, so the per-stage means are per frame
+        self.ms: tuple[dict[str, float], dict[str, float]] = tuple({k: 0.0 for k in STAGES[:-1]} for _ in range(2))
         self._booked = (0.0, 0.0)  # time inside the current lap already booked elsewhere [ms]
 
     def _book(self, stage: str, since: tuple[float, float], minus: tuple[float, float] = (0.0, 0.0)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -45,7 +45,9 @@ class Tracks:
 
     def keep(self, mask: np.ndarray) -> "Tracks":
         """The tracks where the (N,) bool ``mask`` is true (every array filtered alike)."""
-        return Tracks(*(getattr(self, name)[mask] for name in _COLUMNS))
+        # spelled out: a generator over the columns cost more than the indexing (three calls a frame)
+        return Tracks(self.ids[mask], self.uv[mask], self.uv_raw[mask], self.age[mask], self.disp[mask],
+                      self.p_ref[mask], self.stereo_fail[mask], self.flow[mask])
 
     def extend(self, ids: np.ndarray, uv: np.ndarray, uv_raw: np.ndarray) -> "Tracks":
         """These tracks plus new ones: (M,) int64 ids at (M, 2) rectified and raw pixels [px], age 0,
@@ -62,5 +64,3 @@ class Tracks:
             flow=np.concatenate([self.flow, np.zeros((m, 2))]),
         )
 
-
-_COLUMNS = tuple(f.name for f in fields(Tracks))

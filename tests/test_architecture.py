@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 STDLIB = set(sys.stdlib_module_names) | {"__future__"}
 
 KERNEL = {"vio.types", "vio.errors", "vio.configtools", "vio.fsutil", "vio.warnings", "vio.trajectory", "vio.geometry",
-          "vio.stats", "vio.camera", "vio.checks", "vio.health"}
+          "vio.stats", "vio.camera", "vio.checks", "vio.health", "vio.exactfloat"}
 
 # Optional extras: never imported at module level anywhere in the product, so the core install works without them.
 OPTIONAL = ("rosbags", "mcap", "rerun", "ray", "open3d", "torch", "cupy", "skimage")

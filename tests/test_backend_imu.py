@@ -97,3 +97,48 @@ def test_a_wrong_gravity_sign_breaks_the_prediction():
         errs.append(np.linalg.norm(pred.pose().translation() - p[-1]))
     assert errs[0] < 1e-5
     assert errs[1] > 0.3  # 2 g over 0.2 s: 0.5 * 19.6 * 0.04 = 0.39 m
+
+
+def _reference_integration(pim, batch: ImuBatch, t0: int, t1: int) -> None:
+    """The midpoint rule written plainly: ends interpolated (held outside the span), every interval's mean
+    acceleration rotated by half its mean bias-corrected gyro rotation (scipy), then GTSAM's update."""
+    from scipy.spatial.transform import Rotation
+
+    t = batch.t_ns
+    inner = (t > t0) & (t < t1)
+    ends = np.clip([t0, t1], t[0], t[-1])
+    g_end, a_end = batch.interpolate(ends)
+    ts = np.r_[t0, t[inner], t1]
+    gs = np.vstack([g_end[:1], batch.gyro_rad_s[inner], g_end[1:]])
+    accs = np.vstack([a_end[:1], batch.acc_m_s2[inner], a_end[1:]])
+    b = pim.biasHat()
+    for k in range(len(ts) - 1):
+        dt = (ts[k + 1] - ts[k]) * 1e-9
+        if dt <= 0:
+            continue
+        gm, am = 0.5 * (gs[k] + gs[k + 1]), 0.5 * (accs[k] + accs[k + 1])
+        am = Rotation.from_rotvec((gm - b.gyroscope()) * 0.5 * dt).apply(am - b.accelerometer()) + b.accelerometer()
+        pim.integrateMeasurement(am, gm, dt)
+
+
+@pytest.mark.parametrize("rate", [1e-4, 2.0, 60.0])  # rad/s: tiny, ordinary, and half-steps above 0.05 rad
+def test_integrate_batch_equals_the_plain_midpoint_rule(rate: float):
+    rng = np.random.default_rng(11)
+    params = make_preintegration_params(EUROC_NOISE, ImuConfig())
+    bias = gtsam.imuBias.ConstantBias(np.array([0.05, -0.02, 0.1]), np.array([0.01, 0.003, -0.02]))
+    for _ in range(20):
+        n = int(rng.integers(1, 12))
+        t = (10**9 + np.cumsum(rng.integers(3_000_000, 7_000_000, n))).astype(np.int64)
+        batch = ImuBatch(t, rng.normal(size=(n, 3)) * rate, rng.normal(size=(n, 3)) + [0.0, 0.0, 9.81])
+        t0 = int(t[0]) - int(rng.integers(0, 4_000_000))  # before, at or inside the span
+        t1 = int(t[-1]) + int(rng.integers(-1_000_000, 4_000_000))
+        if t1 <= t0:
+            continue
+        fast = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        ref = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        assert integrate_batch(fast, batch, t0, t1) == t1
+        _reference_integration(ref, batch, t0, t1)
+        assert ref.deltaTij() > 0
+        np.testing.assert_allclose(fast.deltaRij().matrix(), ref.deltaRij().matrix(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.deltaPij(), ref.deltaPij(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.deltaVij(), ref.deltaVij(), rtol=0, atol=1e-12)

@@ -127,3 +127,40 @@ def test_frame_poses_are_the_same_before_and_after_their_keyframe_is_final():
     assert log.held_imu_pieces() == 5  # keyframe 0's frames are final (keyframe 1 onwards keep theirs)
     after = log.trajectory(kfs, None)
     np.testing.assert_array_equal(after.matrices(), before.matrices())
+
+
+def _track_for(table: LandmarkTable, keyframes: int, dt_s: float) -> list[dict[int, float]]:
+    """Feed one unchanging scene to ``table`` at keyframes ``dt_s`` apart; the stamps of each keyframe's graph
+    (factor indices made up, landmarks forgotten as the smoother would)."""
+    p_W = _points_in_front(4, 3.0)
+    ids = np.arange(4)
+    T = np.eye(4)
+    table.start(0, 0.0, _observe(0, ids, p_W, T))
+    out = []
+    for k in range(1, keyframes):
+        t = k * dt_s
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {X(k): t}
+        added = table.add_keyframe(k, _observe(int(t * 1e9), ids, p_W, T), T, lambda j: T, graph, values, stamps)
+        table.register_factors(added, list(range(10 * k, 10 * k + len(added))), 0)
+        table.forget_marginalised(t)
+        out.append({key: s for key, s in stamps.items() if key != X(k)})
+    return out
+
+
+def test_a_landmark_span_caps_its_window_stamp_and_a_long_track_starts_a_new_landmark():
+    unlimited = LandmarkTable(CAM, VisualConfig(), lag_s=1.0)
+    stamps = _track_for(unlimited, 30, 0.1)
+    assert len(unlimited) == 4  # one landmark per track, stamped with its latest keyframe
+    assert all(np.allclose(list(s.values()), 0.1 * (k + 1)) for k, s in enumerate(stamps))
+
+    capped = LandmarkTable(CAM, VisualConfig(max_landmark_span_s=0.5), lag_s=1.0)
+    stamps = _track_for(capped, 30, 0.1)
+    first = stamps[0]  # keyframe 1 made the landmarks from keyframes 0 and 1
+    assert set(first) == {L(n) for n in range(4)} and np.allclose(list(first.values()), 0.1)
+    # from keyframe 6 on the stamp stays at 0.0 + 0.5 s; after 0.5 + 1.0 s the landmarks leave the window
+    assert len(stamps[6]) == 4 and np.allclose(list(stamps[6].values()), 0.5)
+    assert len(capped) > 4 and len(capped) % 4 == 0  # each track restarted as new landmarks
+    assert max(max(s.values(), default=0.0) for s in stamps) <= 0.1 * 29 + 1e-9
+    for s in stamps:  # no landmark is ever stamped older than the lag behind its keyframe (it would be gone)
+        t = max(s.values(), default=None)
+        assert t is None or min(s.values()) >= t - 1.0 - 1e-9

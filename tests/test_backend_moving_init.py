@@ -16,7 +16,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from backend_scenario import EUROC_NOISE, Motion, make_scenario, pose_errors  # noqa: E402
 
-from vio.backend.config import BackendConfig, InitMode, StaticInitConfig  # noqa: E402
+from vio.backend.config import BackendConfig, InitMode, MovingInitConfig, StaticInitConfig  # noqa: E402
 from vio.backend.moving_init import kabsch, stereo_points  # noqa: E402
 from vio.backend.smoother import Smoother  # noqa: E402
 from vio.errors import InitError  # noqa: E402
@@ -60,6 +60,17 @@ def test_a_moving_start_with_noise_and_biases_stays_bounded_and_finds_the_gyro_b
     np.testing.assert_allclose(st.bias_gyro, sc.bias_gyro, atol=1e-3)
     dp, ang = pose_errors(*(lambda t: (t.t_ns, t.matrices()))(sm.trajectory()), sc)
     assert dp.max() < 0.02 and ang.max() < 0.6
+
+
+def test_a_short_count_keeps_collecting_keyframes_until_they_span_min_span_s():
+    """Keyframes every 0.2 s: 3 of them span only 0.4 s, so the buffer grows to 5 (0.8 s) before aligning."""
+    sc = make_scenario(seconds=3.0, motion=MOVING)
+    cfg = BackendConfig(moving_init=MovingInitConfig(keyframes=3, min_span_s=0.8))
+    sm = Smoother(sc.camera, EUROC_NOISE, cfg)
+    online = sc.feed(sm)
+    i0, st, z_err, v_err = _init_checks(sm, online, sc)
+    assert st.moving and i0 == 16  # frames 0, 4, 8, 12, 16
+    assert z_err < 0.02 and v_err < 1e-3
 
 
 def test_auto_mode_prefers_the_standstill_when_there_is_one():

@@ -123,3 +123,21 @@ def test_landmarks_kept_alive_by_new_stamps_and_removed_factors_with_a_prior_nev
     assert removed == 12
     assert win.size() < 3 * 12 + 3 * 80
     assert abs(win.estimate().atPose3(X(120)).x() - 12.0) < 0.5
+
+
+def test_marginal_covariance_equals_isam2s_after_marginalisation_and_factor_removal():
+    rng = np.random.default_rng(5)
+    win = FixedLagWindow(1.0, _params())
+    _start(win)
+    for k in range(1, 40):
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        _chain_step(k, rng, graph, values)
+        t = 0.1 * k
+        win.update(graph, values, {X(k): t, V(k): t, B(k): t}, [])
+    est = win.estimate()
+    assert not est.exists(X(20)) and est.exists(X(35))  # marginal factors are in the window now
+    for key in (X(31), X(35), X(39), V(33), B(39)):
+        reference = np.asarray(win.fls.marginalCovariance(key))
+        cov = win.marginal_covariance(key)
+        np.testing.assert_allclose(cov, reference, rtol=1e-8, atol=1e-14)
+    assert win.marginal_covariance(X(39))[3, 3] > win.marginal_covariance(X(30))[3, 3]  # the chain end drifts

@@ -145,6 +145,41 @@ def test_the_array_tsdf_equals_open3d_where_both_observed(fused) -> None:
     assert np.percentile(d, 99) < 0.1 * VOXEL
 
 
+def test_depth_weighted_fusion_agrees_between_open3d_and_the_array_kernel(scene, pinhole) -> None:
+    """Near depths weigh twice: Open3D (near part integrated again) equals the kernel's weight-2 update."""
+    from vio.dense.kernels import tsdf_update
+    from vio.dense.tsdf_open3d import Open3DTSDF
+
+    origin, shape, trunc, near = np.array([-44, -34, -4]), (89, 69, 59), 4 * VOXEL, 2.0
+    o3 = Open3DTSDF(VOXEL, trunc, 4.0, near_depth_m=near, near_weight=2)
+    tsdf, weight = np.ones(shape, np.float32), np.zeros(shape, np.float32)
+    plain = np.zeros(shape, np.float32)
+    for T in POSES[:3]:
+        z = _true_z(scene, pinhole, T)
+        o3.integrate(z, K, np.linalg.inv(T))
+        tsdf_update(np, tsdf, weight, origin, VOXEL, z, K, np.linalg.inv(T), trunc, 4.0, near, 2.0)
+        tsdf_update(np, np.ones(shape, np.float32), plain, origin, VOXEL, z, K, np.linalg.inv(T), trunc, 4.0)
+    assert (weight > plain).sum() > 10000 and (weight[plain > 0] <= 2 * plain[plain > 0]).all()  # it took effect
+    t_o3, w_o3 = o3.to_dense(origin, shape)
+    both = (w_o3 > 0) & (w_o3 == weight)
+    assert both.sum() > 10000 and np.abs(t_o3[both] - tsdf[both]).max() < 1e-4
+
+
+def test_free_space_rays_clear_the_range_in_front_of_a_far_surface() -> None:
+    """A surface beyond the free-space range clears the range; a near one clears up to the margin before it."""
+    from vio.dense.kernels import free_space_hits
+
+    Kc = np.array([[100.0, 0, 10], [0, 100.0, 10], [0, 0, 1]])
+    origin, shape = np.array([-20, -20, -2]), (41, 41, 160)  # camera at the origin looking along +z
+    reach = {}
+    for z_surf in (8.0, 3.0):
+        hits = np.zeros(shape, np.int32)
+        free_space_hits(np, hits, origin, VOXEL, np.full((21, 21), z_surf, np.float32), Kc, np.eye(4), 0.2, 5.0, 1)
+        axis = hits[20, 20]  # the voxels on the optical axis, centre z = (k - 2) * VOXEL
+        reach[z_surf] = (np.flatnonzero(axis).max() - 2) * VOXEL
+    assert abs(reach[8.0] - 5.0) <= VOXEL and abs(reach[3.0] - 2.8) <= VOXEL
+
+
 def test_dense_export_of_open3d_meshes_identically(fused) -> None:
     from vio.dense.tsdf_open3d import mesh_from_dense
 

@@ -222,3 +222,27 @@ def test_a_static_trajectory_is_aligned_on_its_orientations_not_on_position_jitt
     s = np.linspace(0, np.pi, n)
     moving = Trajectory(t, np.stack([np.cos(s), np.sin(s), 0.1 * s], axis=1), gt.R_W_X)
     assert not align(moving, moving, Alignment.SE3).from_orientations
+
+
+def test_the_per_pair_shortcut_equals_evo_s_term_by_term_relative_error():
+    """D_j D_iᵀ has the angle of evo's R(E) and |D_iᵀ Δe - Δg| its translation; not orthonormal
+    rotations (6-digit files) take evo's literal products, which scipy then projects."""
+    from vio.eval.metrics import PoseDifferences, pose_differences, relative_errors, rotation_angle_deg
+
+    gt = _helix()
+    est = _noisy(gt).transformed(_T([0.1, -0.2, 0.4], [1.0, 2.0, 3.0]))
+    i = np.arange(0, 390)
+    j = i + np.random.default_rng(4).integers(1, 10, len(i))
+    diffs = pose_differences(gt, est)
+    assert diffs.D is not None
+    fast = relative_errors(gt, est, i, j, diffs)
+    literal = relative_errors(gt, est, i, j, PoseDifferences(None))
+    assert fast[1].min() > 0.05 and fast[0].min() > 1e-3  # real errors, not zeros
+    np.testing.assert_allclose(fast[0], literal[0], rtol=1e-12)
+    np.testing.assert_allclose(fast[1], literal[1], rtol=1e-10)
+    R = gt.R_W_X[j] @ np.swapaxes(est.R_W_X[i], 1, 2)
+    np.testing.assert_array_equal(rotation_angle_deg(R, valid=True), rotation_angle_deg(R))
+    rough = Trajectory(gt.t_ns, gt.p_W_X, np.round(gt.R_W_X, 6))  # off orthonormal by ~1e-6
+    assert pose_differences(rough, est).D is None
+    np.testing.assert_array_equal(relative_errors(rough, est, i, j)[1],
+                                  relative_errors(rough, est, i, j, PoseDifferences(None))[1])

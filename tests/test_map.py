@@ -149,16 +149,24 @@ def test_a_missing_map_is_refused(tmp_path: Path, sessions: dict[str, Path]) -> 
 
 def test_the_second_session_relocalises_at_once_and_lands_in_the_map_frame(sessions: dict[str, Path]) -> None:
     run_b = sessions["runB"]
-    m = json.loads((run_b / "stats.json").read_text())["map"]
+    st = json.loads((run_b / "stats.json").read_text())
+    m = st["map"]
     assert m["relocalised"] and m["matches_accepted"] >= 2 and m["map_keyframes_used"] >= 2
-    # the second keyframe (two consistent matches are needed), 0.5 s after the estimator started
-    assert m["relocalisation"]["keyframe"] == 1 and m["relocalisation"]["after_first_keyframe_s"] <= 1.0
+    # the first frame's query (during the 1 s static initialisation) starts the consistency chain, so
+    # the first keyframe relocalises, and is applied at once: 1 s after the first frame
+    assert m["first_frame_query"]["after_start_s"] == 0.0 and m["first_frame_query"]["verified"] is not None
+    rel = m["relocalisation"]
+    assert rel["keyframe"] == 0 and rel["after_first_keyframe_s"] == 0.0
+    assert rel["after_start_s"] <= 1.0 and rel["applied_after_start_s"] <= 1.0
+    # once in the map's frame, map reuse by projection anchors the keyframes to the map's
+    assert st["loop"]["reuse"]["map_anchors"] >= 3
     al = alignment_of(_gt(sessions["A"]), read_tum(sessions["runA"] / "trajectory.txt"), SE3)
     gt_b = _gt(sessions["B"])
     # B's own odometry frame (first pose) is far from A's: the map is what brings it there
     far = evaluate(gt_b, read_tum(run_b / "trajectory_odom.txt"), SE3, alignment=al).ate_stats()["rmse"]
     near = evaluate(gt_b, read_tum(run_b / "trajectory.txt"), SE3, alignment=al).ate_stats()["rmse"]
-    assert far > 0.5 and near < 0.02, (far, near)
+    online = evaluate(gt_b, read_tum(run_b / "trajectory_online.txt"), SE3, alignment=al).ate_stats()["max"]
+    assert far > 0.5 and near < 0.02 and online < 0.05, (far, near, online)  # online: in the map from its start
 
 
 def test_update_map_merges_the_new_keyframes_with_edges_to_the_map(sessions: dict[str, Path]) -> None:

@@ -79,6 +79,28 @@ def test_estimator_applies_only_a_significant_offset() -> None:
             assert s["time_offset_s"] == 0.0 and est.offset_ns == 0  # within noise: nothing applied
 
 
+def _run_estimator(td: float, cfg: TimeOffsetConfig, seconds: float) -> TimeOffsetEstimator:
+    R_B_C = np.eye(3)
+    t_g, w, t_c, R_vis = _scene(td, np.zeros(3), noise=2e-4, seconds=seconds, seed=4)
+    est = TimeOffsetEstimator(R_B_C, cfg)
+    est.add_imu(ImuBatch(t_g, w, np.zeros_like(w)))
+    est.add_frame(_obs(t_c[0], None))
+    for t, R in zip(t_c[1:], R_vis):
+        est.add_frame(_obs(t, R.as_matrix()))
+    return est
+
+
+def test_solves_back_off_while_the_offset_is_settled() -> None:
+    every = TimeOffsetConfig(replay_s=0.0, window_s=6.0, max_update_interval_s=1.0)  # a solve every second
+    backoff = TimeOffsetConfig(replay_s=0.0, window_s=6.0, max_update_interval_s=8.0)
+    plain, fewer = _run_estimator(0.0, every, 30.0), _run_estimator(0.0, backoff, 30.0)
+    assert plain.solves >= 25
+    assert fewer.solves <= 8  # 1, 2, 4, 8, 8, ... seconds apart
+    assert plain.offset_ns == fewer.offset_ns == 0 and abs(fewer.estimate_s) < 1e-3
+    shifted = _run_estimator(0.018, backoff, 12.0)  # a real offset is applied as before
+    assert shifted.changes >= 1 and abs(shifted.offset_ns * 1e-9 - 0.018) < 1e-3
+
+
 def _source(n: int = 8):
     t_imu = np.arange(0, 60_000_000 * (n + 1), 5_000_000, dtype=np.int64)
     g = np.stack([np.sin(t_imu * 1e-8), np.cos(t_imu * 1e-8), t_imu * 1e-10], axis=1)

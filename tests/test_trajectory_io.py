@@ -527,6 +527,11 @@ def test_the_vectorised_reader_and_the_row_reader_agree_on_stamps_and_lines(tmp_
         ("1.0 1 2 3 0 0 . 1", "not a number: '.'"),
         ("1.0 1 2 3 0 0 1.2.3 1", "not a number: '1.2.3'"),
         ("1.0 1 2 3 0 0 5-3 1", "not a number: '5-3'"),
+        ("1.0 1 2 3 0 0 5- 1", "not a number: '5-'"),
+        ("1.0 1 2 3 0 0 --5 1", "not a number: '--5'"),
+        ("1.0 1 2 3 0 0 1e5e3 1", "not a number: '1e5e3'"),
+        ("1.0 1 2 3 0 0 1e- 1", "not a number: '1e-'"),
+        ("1.0 1 2 3 0 0 - 1", "not a number: '-'"),
         ("1.0 1 2 3 0 0 nan 1", "NaN or inf"),
         ("1.0 1 2 3 0 0 1e999 1", "NaN or inf"),
         ("1.0 1 2 3 0 0 0", "expected 8 columns, found 7"),
@@ -537,3 +542,44 @@ def test_malformed_numbers_in_a_plain_file_name_their_line(tmp_path: Path, row: 
     path.write_text("# t x y z qx qy qz qw\n0.5 1 2 3 0 0 0 1\n" + row + "\n2.0 1 2 3 0 0 0 1\n")
     with pytest.raises(DatasetError, match=rf"^{path}:3: .*{re.escape(fragment)}"):
         read_tum(path)
+
+
+def test_every_layout_of_the_same_numbers_reads_to_the_same_bits_and_lines(tmp_path: Path) -> None:
+    """Single blanks, tabs or commas (the common layout, scanned in one pass), runs of blanks, ", ",
+    leading and trailing blanks, CRLF and blank lines (the general scan) and a comment between rows
+    (the row reader) give the same doubles, stamps and line numbers."""
+    from vio.datasets.table import float_columns, seconds_column_ns
+
+    rng = np.random.default_rng(21)
+    tokens = _hard_decimals(rng, 400)
+    tokens += ["1"] * (-len(tokens) % 7)
+    rows = [tokens[i:i + 7] for i in range(0, len(tokens), 7)]
+    stamps = [ns_to_seconds_str(1_400_000_000_000_000_000 + 10_000_000 * i) for i in range(len(rows))]
+    lines = [[s, *r] for s, r in zip(stamps, rows)]
+    layouts = {
+        "blank": "\n".join(" ".join(r) for r in lines) + "\n",
+        "tab": "\n".join("\t".join(r) for r in lines),  # no final newline
+        "comma": "\n".join(",".join(r) for r in lines) + "\n",
+        "crlf": "\r\n".join(" ".join(r) for r in lines) + "\r\n",
+        "runs": "\n".join("  ".join(r) for r in lines) + "\n",
+        "comma_blank": "\n".join(", ".join(r) for r in lines) + "\n",
+        "padded": "\n".join(" " + " ".join(r) + " " for r in lines) + "\n",
+        "blank_lines": "\n\n".join(" ".join(r) for r in lines) + "\n",
+        "comment": "\n".join(" ".join(r) for r in lines[:3]) + "\n# note\n" + "\n".join(" ".join(r) for r in lines[3:]),
+    }
+    want = np.array([[float(t) for t in r] for r in lines])
+    results = {}
+    for name, body in layouts.items():
+        path = tmp_path / f"{name}.txt"
+        path.write_bytes(("# t x y z a b c\n" + body).encode())
+        table = read_table(path, 8)
+        assert (table.scan is None) == (name == "comment"), name
+        got = float_columns(table, slice(0, 8))
+        assert np.array_equal(got.view(np.int64), want.view(np.int64)), name
+        assert table.rows[2] == lines[2], name
+        results[name] = (table.line_numbers, seconds_column_ns(table, 0))
+    for name in ("tab", "comma", "crlf", "runs", "comma_blank", "padded"):
+        np.testing.assert_array_equal(results[name][0], results["blank"][0])
+    np.testing.assert_array_equal(results["blank_lines"][0], 2 + 2 * np.arange(len(lines)))
+    for name, (_, t) in results.items():
+        np.testing.assert_array_equal(t, 1_400_000_000_000_000_000 + 10_000_000 * np.arange(len(lines)), err_msg=name)

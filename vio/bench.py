@@ -39,18 +39,21 @@ def run_bench(names: Sequence[str], out: Path, shared: Path | None = None, confi
     """Run, evaluate and tabulate the named sequences; writes ``out/<name>/``, ``out/bench.json``, ``out/bench.md``.
 
     Each run is a ``vio run`` in its own process, so its peak RSS is its own. Returns one row per
-    sequence (a failed run: ``{"name", "failed": last stderr line}``).
+    sequence (a failed run: ``{"name", "failed": last stderr line}``). Names of map-then-localise pairs
+    (:data:`vio.mappair.PAIRS`) run their three sessions into ``out/<name>/`` and get a table of their own.
     """
     from vio.errors import VioError
+    from vio.mappair import PAIRS, format_pairs, run_pair
     from vio.sequences import SEQUENCES, bench_dataset, find_shared
     from vio.timeline import soak_summary
 
-    unknown = [s for s in names if s not in SEQUENCES]
+    unknown = [s for s in names if s not in SEQUENCES and s not in PAIRS]
     if unknown:
-        raise VioError(f"unknown benchmark sequence(s) {unknown}; known: {', '.join(SEQUENCES)}")
-    shared_dir = find_shared(shared)
+        raise VioError(f"unknown benchmark sequence(s) {unknown}; known: {', '.join([*SEQUENCES, *PAIRS])}")
+    shared_dir = find_shared(shared) if any(s in SEQUENCES for s in names) else shared
     rows = []
-    for name in names:
+    pair_rows = [run_pair(PAIRS[n], Path(out) / n, shared, config) for n in names if n in PAIRS]
+    for name in [n for n in names if n in SEQUENCES]:
         seq = SEQUENCES[name]
         dataset, gt_override = bench_dataset(seq, shared_dir)
         run_dir = Path(out) / name
@@ -85,8 +88,9 @@ def run_bench(names: Sequence[str], out: Path, shared: Path | None = None, confi
         })
         print(f"[bench] {name}: ATE se3 {rows[-1]['ate_se3_m']:.4f} m, RTF {rows[-1]['real_time_factor']:.2f}",
               flush=True)
-    table = format_table(rows)
+    table = "\n\n".join(([format_table(rows)] if rows else []) + ([format_pairs(pair_rows)] if pair_rows else []))
     print(table)
+    rows += pair_rows
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "bench.json").write_text(json.dumps(rows, indent=2) + "\n")
     (Path(out) / "bench.md").write_text(table + "\n")

@@ -22,6 +22,7 @@ from vio.frontend.config import FrontendConfig
 from vio.frontend.loop import LoopConfig
 from vio.dense.config import DenseConfig
 from vio.health import HealthLimits
+from vio.loopbounds import LoopBoundsConfig
 from vio.recovery import RecoveryConfig
 
 
@@ -37,6 +38,8 @@ class VioConfig:
         health: when a run counts as degraded or untrusted (``vio.health``).
         dense: dense stereo depth, TSDF fusion and occupancy of ``vio map`` / ``vio run --dense`` (``vio.dense``).
         recovery: long tracking losses and resets: relocalisation, separate segments (``vio.recovery``).
+        loop_bounds: redundant-keyframe culling of the place database and the online pose graph's window
+            (``vio.loopbounds``): loop closure's memory and time per keyframe stay bounded on long runs.
         seed: seed of every random stream (RANSAC is seeded through OpenCV's RNG).
         threads: CPU threads a run may use: 1 keeps everything in the main thread (one-core timings);
             2 or more decode the next frames in a worker thread; 0: 2 where the machine has two cores or
@@ -53,6 +56,7 @@ class VioConfig:
     health: HealthLimits = field(default_factory=HealthLimits)
     dense: DenseConfig = field(default_factory=DenseConfig)
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    loop_bounds: LoopBoundsConfig = field(default_factory=LoopBoundsConfig)
     seed: int = 0
     threads: int = 0
     timeline_every_s: float = 10.0

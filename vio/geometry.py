@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -23,11 +25,9 @@ def integrate_gyro(imu: ImuBatch, bias_gyro: np.ndarray | None = None) -> np.nda
         return np.eye(3)
     w = imu.gyro_rad_s - (np.zeros(3) if bias_gyro is None else np.asarray(bias_gyro))
     dt = np.diff(imu.t_ns).astype(np.float64) * 1e-9
-    steps = Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * dt[:, None])
-    R = Rotation.identity()
-    for step in steps:
-        R = R * step
-    return R.as_matrix()
+    steps = Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * dt[:, None]).as_matrix()  # (n-1, 3, 3), time order
+    # composed as matrices: a Rotation product per sample cost ten times more (it runs every frame)
+    return functools.reduce(np.matmul, steps)
 
 
 def rigid_inverse(T: np.ndarray) -> np.ndarray:

@@ -40,9 +40,11 @@ from scipy.spatial.transform import Rotation
 from vio import mapstore
 from vio.backend.mapgraph import MapAnchor, optimize_in_map
 from vio.backend.posegraph import (PoseGraphConfig, PoseGraphResult, correct_trajectory, odometry_sigmas,
-                                   optimize_pose_graph)
+                                   optimize_pose_graph, optimize_window)
 from vio.frontend.loop import KeyframeFeatures, LoopConfig, LoopDetector, LoopResult
 from vio.frontend.vocabulary import DEFAULT_PATH
+from vio.loopbounds import KeyframeCuller, LoopBoundsConfig
+from vio.mapreuse import MapReuse
 from vio.stats import summarize
 from vio.types import FrameObservations, KeyframeState, LoopConstraint, RectifiedStereoCamera, Trajectory
 
@@ -61,8 +63,12 @@ class LoopClosure:
 
     def __init__(self, camera: RectifiedStereoCamera, cfg: LoopConfig | None = None,
                  pg_cfg: PoseGraphConfig | None = None, seed: int = 0, prior_map: mapstore.VioMap | None = None,
-                 map_path: str | Path = "map", update_map: bool = False, start_t_ns: int | None = None) -> None:
+                 map_path: str | Path = "map", update_map: bool = False, start_t_ns: int | None = None,
+                 bounds: LoopBoundsConfig | None = None) -> None:
         self.detector = LoopDetector(camera, cfg, seed=seed)
+        self.culler = KeyframeCuller(bounds)  # redundant keyframes leave the place database (vio.loopbounds)
+        self.windowed_solves = 0  # online pose-graph solves over the last keyframes only
+        self.cpu_ms_states = self.cpu_ms_optimize = 0.0  # CPU of the online solves (main thread) [ms]
         self.camera = camera
         voc = self.detector.cfg.vocabulary
         self.vocabulary_sha256 = mapstore.file_sha256(Path(voc) if voc else DEFAULT_PATH)
@@ -102,6 +108,13 @@ class LoopClosure:
         self.breaks: list[tuple[int, int]] = []  # (lost_from_t_ns, lost_to_t_ns) of each event
         self._break_sigmas = np.zeros(6)
         self._bridged = False  # an accepted loop crossed a break since the last optimisation
+        rcfg = self.detector.cfg.reuse
+        self.reuse = MapReuse(camera, rcfg, seed) if rcfg.enabled else None
+        self.reuse_edges: list[LoopConstraint] = []  # map-reuse matches to this run's keyframes
+        self.reuse_anchors: list[MapAnchor] = []  # ... and to the prior map's keyframes
+        self._reuse_optimised = 0
+        self.early_query: dict | None = None  # the prior map queried by the first frame (on_early_frame)
+        self._reuse_anchor_inlier: np.ndarray | None = None
 
     def on_keyframe(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations,
                     keyframe_poses: Callable[[], list[KeyframeState]]) -> LoopConstraint | None:
@@ -112,11 +125,29 @@ class LoopClosure:
         ``keyframe_poses`` returns the current odometry keyframe states (all keyframes, index order).
         """
         self.kf_t_ns[kf] = int(t_ns)
-        if self._executor is None:
-            return self._apply(kf, self.detector.process(kf, t_ns, left, obs), keyframe_poses)
+        # until relocalised in a prior map, the first keyframes are processed at once (not one keyframe late)
+        if self._executor is None or (self.prior_map is not None and self.relocalised is None
+                                      and kf <= self.detector.cfg.consistency):
+            loop = self.collect(keyframe_poses)
+            return self._apply(kf, self.detector.process(kf, t_ns, left, obs), keyframe_poses) or loop
         loop = self.collect(keyframe_poses)
         self._pending = (kf, self._executor.submit(self.detector.process, kf, t_ns, left, obs))
         return loop
+
+    def wants_early_frame(self) -> bool:
+        """A frame before the first keyframe is wanted (:meth:`on_early_frame`)."""
+        return (self.prior_map is not None and self.early_query is None and not self.kf_t_ns
+                and self.detector.cfg.consistency > 1)
+
+    def on_early_frame(self, t_ns: int, left: np.ndarray, obs: FrameObservations) -> None:
+        """The first frame, before the estimator starts (rectified uint8 left image, observations with stereo),
+        queries the prior map: its verified match starts the consistency chain the first keyframe completes."""
+        if not self.wants_early_frame():
+            return
+        res = self.detector.query_map(-1, t_ns, left, obs)
+        self.early_query = {"t_ns": int(t_ns), "verified": None if res is None or res.verified is None else
+                            {"map_kf": res.verified[0], "inliers": res.verified[1]},
+                            "reason": None if res is None else res.reason}
 
     def add_break(self, lost_from_t_ns: int, lost_to_t_ns: int, edge_sigmas: np.ndarray, lift_gap: bool) -> None:
         """A long tracking loss or a reset over [lost_from_t_ns, lost_to_t_ns] [ns] (:mod:`vio.recovery`).
@@ -165,45 +196,76 @@ class LoopClosure:
             self.map_matches.append(lc)
             self.anchors.append(MapAnchor(lc.query_kf, self.prior_map.T_W_B[lc.match_kf] @ lc.T_match_query,
                                           lc.covariance))
+        if self.reuse is not None and keyframe_poses is not None:
+            keyframe_poses = self._reuse_at(kf, keyframe_poses)
         if keyframe_poses is not None:
             self._maybe_optimize(kf, keyframe_poses)  # also for loops still waiting for an optimisation
+        # after map reuse, which queries with kf's features
+        if self.culler.decide(kf, res, keyframe_poses, self.T_map_odom):
+            self.detector.cull(kf)
         return res.loop
 
     def _maybe_optimize(self, kf: int, keyframe_poses: Callable[[], list[KeyframeState]]) -> None:
         n_constraints = len(self.loops) + len(self.anchors)
-        if n_constraints == self._loops_optimised:
+        n_reuse = len(self.reuse_edges) + len(self.reuse_anchors)
+        if n_constraints == self._loops_optimised and n_reuse == self._reuse_optimised:
             return
+        min_gap = self.pg_cfg.online_min_keyframes
+        if self.reuse is not None and n_reuse != self._reuse_optimised:
+            min_gap = min(min_gap, self.reuse.cfg.optimize_every_keyframes)
         first_anchor = bool(self.anchors) and self.relocalised is None
         if (not first_anchor and not self._bridged and self._last_opt_kf is not None
-                and kf - self._last_opt_kf < self.pg_cfg.online_min_keyframes):
+                and kf - self._last_opt_kf < min_gap):
             return
         self._last_opt_kf = kf
         self._loops_optimised = n_constraints
+        self._reuse_optimised = n_reuse
         self._bridged = False
-        tic = time.perf_counter()
+        tic, cpu0 = time.perf_counter(), time.thread_time()
         states = keyframe_poses()
+        cpu1 = time.thread_time()
         T_odom = np.stack([k.T_W_B for k in states])
         weak = self._weak_edges(np.array([k.t_ns for k in states], np.int64))
         if first_anchor:
             self.relocalised = (self.anchors[0].query_kf, max(self.kf_t_ns.values()))
         initial = self._initial(T_odom)
         if self.anchors:
-            T_map_B = optimize_in_map(T_odom, self._own_loops(len(T_odom)), self._anchors(len(T_odom)), initial,
+            T_map_B = optimize_in_map(T_odom, self._graph_loops(len(T_odom)), self._anchors(len(T_odom)), initial,
                                       self.pg_cfg, weak_edges=weak).T_map_B
         else:
-            T_map_B = optimize_pose_graph(T_odom, self.loops, self.pg_cfg, initial=initial, weak_edges=weak).T_map_B
+            pg = optimize_window(T_odom, self._graph_loops(len(T_odom)), self.pg_cfg, initial,
+                                 self.culler.cfg.posegraph_window_kf, weak_edges=weak)
+            T_map_B = pg.T_map_B
+            self.windowed_solves += pg.first_free > 0
         T_map_odom_new = T_map_B[-1] @ np.linalg.inv(T_odom[-1])
         self.jumps_m.append(float(np.linalg.norm((T_map_odom_new @ T_odom[-1])[:3, 3]
                                                  - (self.T_map_odom @ T_odom[-1])[:3, 3])))
         self.T_map_odom = T_map_odom_new
         self._last_T_map_B, self._last_T_odom = T_map_B, T_odom
         self.ms_optimize.append((time.perf_counter() - tic) * 1e3)
+        self.cpu_ms_states += (cpu1 - cpu0) * 1e3  # fetching the keyframe states: O(keyframes)
+        self.cpu_ms_optimize += (time.thread_time() - cpu1) * 1e3
 
     def _own_loops(self, n: int) -> list[LoopConstraint]:
         return [lc for lc in self.loops if lc.query_kf < n and lc.match_kf < n]
 
+    def _graph_loops(self, n: int) -> list[LoopConstraint]:
+        """The pose graph's edges besides odometry: this run's loops, then its map-reuse edges."""
+        return self._own_loops(n) + [lc for lc in self.reuse_edges if lc.query_kf < n and lc.match_kf < n]
+
     def _anchors(self, n: int) -> list[MapAnchor]:
-        return [a for a in self.anchors if a.query_kf < n]
+        """Anchors in the prior map: the place-recognition matches, then the map-reuse ones."""
+        return [a for a in self.anchors + self.reuse_anchors if a.query_kf < n]
+
+    def _reuse_at(self, kf: int, keyframe_poses: Callable[[], list[KeyframeState]]
+                  ) -> Callable[[], list[KeyframeState]]:
+        """Map reuse by projection for keyframe ``kf`` (:mod:`vio.mapreuse`); ``keyframe_poses``, memoised."""
+        in_map = self.prior_map if self.relocalised is not None else None
+        m, states = self.reuse.at_keyframe(kf, keyframe_poses, self.detector.keyframe_features(), self.T_map_odom,
+                                           self._last_T_map_B, self._last_T_odom, in_map)
+        if m is not None:
+            (self.reuse_anchors if m.in_map else self.reuse_edges).append(m.constraint())
+        return lambda: states
 
     def _initial(self, T_odom: np.ndarray) -> np.ndarray | None:
         """(N, 4, 4) initial guess of a graph over keyframe poses ``T_odom`` (None: the odometry).
@@ -245,7 +307,7 @@ class LoopClosure:
         if not keyframes:
             return trajectory_odom, keyframes
         T_odom = np.stack([k.T_W_B for k in keyframes])
-        loops, anchors = self._own_loops(len(keyframes)), self._anchors(len(keyframes))
+        loops, anchors = self._graph_loops(len(keyframes)), self._anchors(len(keyframes))
         if not loops and not anchors:
             return trajectory_odom, keyframes
         if anchors:
@@ -253,7 +315,8 @@ class LoopClosure:
                 self.relocalised = (anchors[0].query_kf, int(keyframes[-1].t_ns))
             res = optimize_in_map(T_odom, loops, anchors, self._initial(T_odom), self.pg_cfg,
                                   weak_edges=self._weak_edges(np.array([k.t_ns for k in keyframes])))
-            self._map_inlier = res.anchor_inlier
+            n_match = len([a for a in self.anchors if a.query_kf < len(keyframes)])
+            self._map_inlier, self._reuse_anchor_inlier = res.anchor_inlier[:n_match], res.anchor_inlier[n_match:]
             self.final = PoseGraphResult(res.T_map_B, res.loop_inlier, res.loop_inlier.astype(float), res.ms)
         else:
             self.final = optimize_pose_graph(T_odom, loops, self.pg_cfg,
@@ -314,6 +377,12 @@ class LoopClosure:
                  for lc, ok in zip(matches, inl) if lc.query_kf in pos]
         return mapstore.merge(self.prior_map, own, cross)
 
+    def sizes(self) -> dict:
+        """What grows with the run (``stats["timeline"]`` samples): place-database keyframes, loop constraints."""
+        return {"place_db_keyframes": self.culler.kept, "loop_constraints": len(self.loops),
+                "posegraph_cpu_ms": round(self.cpu_ms_optimize, 1),
+                "posegraph_states_cpu_ms": round(self.cpu_ms_states, 1)}
+
     def stats(self) -> dict:
         """``stats.json`` entries (see ``vio run``)."""
         d = self.detector
@@ -339,7 +408,13 @@ class LoopClosure:
                                  "worker_thread": self.detector.cfg.worker_thread,
                                  "worker_wait_ms": summarize(self.ms_wait),
                                  "posegraph_final_ms": None if self.final is None else self.final.ms,
-                                 "online_jump_m": summarize(self.jumps_m)},
+                                 "online_jump_m": summarize(self.jumps_m),
+                                 "online_jumps_over_1cm": int(sum(j > 0.01 for j in self.jumps_m)),
+                                 "reuse": {"enabled": False} if self.reuse is None else self.reuse.stats(
+                                     None if self.final is None else self.final.loop_inlier[len(self._own_loops(
+                                         len(self._keyframes_odom))):], self._reuse_anchor_inlier),
+                                 "place_db": self.culler.stats(),
+                                 "posegraph_online_windowed": self.windowed_solves},
         }
 
     def _map_stats(self) -> dict | None:
@@ -358,6 +433,8 @@ class LoopClosure:
         inl = None if self._map_inlier is None else int(np.sum(self._map_inlier))
         return {"path": self.map_path, "map_keyframes": self.prior_map.num_keyframes,
                 "relocalised": self.relocalised is not None, "relocalisation": reloc,
+                "first_frame_query": None if self.early_query is None else self.early_query | {
+                    "after_start_s": None if t0 is None else (self.early_query["t_ns"] - t0) * 1e-9},
                 "matches_accepted": len(self.map_matches), "matches_posegraph_inliers": inl,
                 "map_keyframes_used": len(used), "map_keyframes_used_ids": used,
                 "matches": [{"query_kf": lc.query_kf, "map_kf": lc.match_kf, "inliers": lc.num_inliers,

@@ -90,15 +90,15 @@ class Pipeline:
                                    else replace(cfg.backend.time_offset, estimate=False))  # no IMU: nothing to align
         frame_idx = seq.index_range(start_s, seconds)
         loop = LoopClosure(tracker.camera, cfg.loop, cfg.posegraph, cfg.seed, self.prior_map, self.map_path,
-                           self.update_map, int(seq.frame_t_ns[frame_idx[0]]) if len(frame_idx) else None
-                           ) if cfg.loop.enabled else None
+                           self.update_map, int(seq.frame_t_ns[frame_idx[0]]) if len(frame_idx) else None,
+                           bounds=cfg.loop_bounds) if cfg.loop.enabled else None
         clock = StageClock()
         online = _PoseList()
         health = HealthLog()
         recovery = Recovery(cfg.recovery, loop)              # long losses / resets -> relocalise or split
         decoded = seq.frames_with_imu(start_s, seconds)
         if cfg.effective_threads() >= 2:
-            decoded = prefetch(decoded, depth=4)             # decode ahead on the second core
+            decoded = prefetch(decoded, depth=4, prepare=lambda pair: pair[0].decode_right())  # 2nd core decodes
         frames = ImuRetimer(decoded, lambda: toff.offset_ns, toff.add_imu, cfg.backend.imu_gap_s * 1e9)  # camera time
         timeline = Timeline(cfg.timeline_every_s)           # RSS and time per frame every few seconds
         for done in range(1, len(frame_idx) + 1):
@@ -120,11 +120,15 @@ class Pipeline:
                 with clock("loop"):
                     left = obs.image_left if obs.image_left is not None else tracker.rectify_left(frame.left)
                     loop.on_keyframe(estimate.kf_index, estimate.t_ns, left, obs, smoother.keyframes)
+            elif estimate is None and loop is not None and obs.is_keyframe and loop.wants_early_frame():
+                with clock("loop"):                          # the first frame queries a prior map
+                    left = obs.image_left if obs.image_left is not None else tracker.rectify_left(frame.left)
+                    loop.on_early_frame(obs.t_ns, left, obs)
             if estimate is not None:
                 online.append(estimate.t_ns, estimate.T_W_B if loop is None else loop.to_map(estimate.T_W_B))
             health.add(frame.index, frame.t_ns, obs.status.value, len(obs), int(np.isfinite(obs.uv_right[:, 0]).sum()),
                        obs.is_keyframe, smoother.imu_status, smoother.resets)
-            timeline.on_frame(obs.t_ns, done, smoother)
+            timeline.on_frame(obs.t_ns, done, smoother, loop)
             if progress is not None:
                 progress(Progress(done, len(frame_idx), estimate, len(obs), obs, frame))
         t_ns = seq.frame_t_ns[frame_idx]

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import TypeVar
 
 T = TypeVar("T")
@@ -24,9 +24,12 @@ class _Failure:
         self.err = err
 
 
-def prefetch(items: Iterator[T], depth: int = 4) -> Iterator[T]:
+def prefetch(items: Iterator[T], depth: int = 4, prepare: Callable[[T], None] | None = None) -> Iterator[T]:
     """Yield the items of ``items`` produced by a daemon thread, at most ``depth`` ahead.
 
+    ``prepare(item)`` runs in the worker on each item before it is handed over (e.g.
+    :meth:`vio.types.StereoFrame.decode_right`, which keeps a decoding error for the
+    consumer's first read, so a run fails where it would without the worker).
     An exception raised by the iterator is re-raised here, at the item where it happened.
     Closing the generator early (``break``, an error downstream) stops the worker.
     """
@@ -36,6 +39,8 @@ def prefetch(items: Iterator[T], depth: int = 4) -> Iterator[T]:
     def work() -> None:
         try:
             for item in items:
+                if prepare is not None:
+                    prepare(item)
                 while not stop.is_set():
                     try:
                         q.put(item, timeout=0.1)

@@ -17,6 +17,12 @@ class _Counted(Protocol):
     def stats(self) -> dict: ...
 
 
+class _Sized(Protocol):
+    """What a sample reads of loop closure (``vio.loopclosure.LoopClosure`` is one)."""
+
+    def sizes(self) -> dict: ...
+
+
 def current_rss_mb() -> float | None:
     """Current resident set size of this process [MiB] (``VmRSS``, not the peak); None off Linux."""
     try:
@@ -35,7 +41,8 @@ class Timeline:
     Each sample: ``t_s`` (data time since the first frame [s]), ``frame`` (frames processed),
     ``rss_mb`` (current RSS [MiB]), ``ms_per_frame`` / ``cpu_ms_per_frame`` (wall / process CPU
     time per frame since the previous sample [ms]; CPU includes the decode and loop-closure
-    threads), ``keyframes``, ``landmarks_in_window``, ``landmarks_total``.
+    threads), ``keyframes``, ``landmarks_in_window``, ``landmarks_total`` and, with loop closure,
+    ``place_db_keyframes`` (keyframes in its place database) and ``loop_constraints``.
     Create it right before the frame loop: the first window then includes the first frame.
     """
 
@@ -46,7 +53,7 @@ class Timeline:
         self._last = (0, time.perf_counter(), time.process_time())  # (frames, wall s, CPU s)
         self._samples: list[dict[str, Any]] = []
 
-    def on_frame(self, t_ns: int, done: int, backend: _Counted) -> None:
+    def on_frame(self, t_ns: int, done: int, backend: _Counted, loop: _Sized | None = None) -> None:
         """Called after each frame: ``t_ns`` its timestamp [ns], ``done`` frames processed so far."""
         if self._t0_ns is None:
             self._t0_ns = int(t_ns)
@@ -55,9 +62,9 @@ class Timeline:
             return
         while self._next_ns <= t_ns:  # a gap in the data longer than every_s gives one sample, not several
             self._next_ns += self.every_ns
-        self._sample(int(t_ns), done, backend)
+        self._sample(int(t_ns), done, backend, loop)
 
-    def _sample(self, t_ns: int, done: int, backend: _Counted) -> None:
+    def _sample(self, t_ns: int, done: int, backend: _Counted, loop: _Sized | None) -> None:
         wall, cpu = time.perf_counter(), time.process_time()
         n0, wall0, cpu0 = self._last
         n = max(done - n0, 1)
@@ -72,7 +79,7 @@ class Timeline:
             "keyframes": b.get("keyframes"),
             "landmarks_in_window": b.get("landmarks_in_window"),
             "landmarks_total": b.get("landmarks_total"),
-        })
+        } | ({} if loop is None else loop.sizes()))
         # The next window starts after this sample, so reading the counters is not charged to it.
         self._last = (done, time.perf_counter(), time.process_time())
 

@@ -156,6 +156,26 @@ class ImuBatch:
 # ----------------------------------------------------------------------------- frames
 
 
+class _DeferredImage:
+    """An image field that may be given as a zero-argument callable (its decoder): the first read
+    calls it and keeps the image, so an image nobody reads is never decoded."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.slot = f"_{name}_value"
+
+    def __get__(self, obj: object, owner: type | None = None) -> np.ndarray | None:
+        if obj is None:
+            return None  # read on the class: the field's default
+        value = obj.__dict__[self.slot]
+        if callable(value):
+            value = value()
+            obj.__dict__[self.slot] = value
+        return value
+
+    def __set__(self, obj: object, value: object) -> None:
+        obj.__dict__[self.slot] = value
+
+
 @dataclass(frozen=True)
 class StereoFrame:
     """One synchronised stereo pair (or a left image whose right partner is missing).
@@ -165,12 +185,33 @@ class StereoFrame:
         t_ns: timestamp [ns].
         left, right: (H, W) uint8 grayscale images (cam0, cam1), distorted as recorded; ``right`` is
             None for a left image without a right one (tracked on the left only, never a keyframe).
+            ``right`` may be given as a zero-argument callable returning the image: it is decoded at
+            its first read (the frontend reads it on stereo frames only), and :attr:`has_right` tells
+            whether there is one without decoding it.
     """
 
     index: int
     t_ns: int
     left: np.ndarray
-    right: np.ndarray | None
+    right: np.ndarray | None = _DeferredImage()  # type: ignore[assignment]
+
+    @property
+    def has_right(self) -> bool:
+        """Whether the frame has a right image (decoded or still deferred), without decoding it."""
+        return self.__dict__["_right_value"] is not None
+
+    def decode_right(self) -> None:
+        """Decode a deferred right image now (a decoding thread ahead of the tracker); an error is kept and
+        raised where ``right`` is first read, as it would be without this call."""
+        value = self.__dict__["_right_value"]
+        if not callable(value):
+            return
+        try:
+            self.__dict__["_right_value"] = value()
+        except Exception as err:  # noqa: BLE001  (raised again at the first read)
+            def fail(err: Exception = err) -> np.ndarray:
+                raise err
+            self.__dict__["_right_value"] = fail
 
 
 class TrackingStatus(enum.Enum):

@@ -157,7 +157,6 @@ def run(args: argparse.Namespace) -> int:
     from vio.errors import ConfigError, DatasetError
     from vio.eval.evaluate import alignment_of, evaluate
     from vio.eval.report import summary_table, write_report
-    from vio.health import read_events
 
     cfg = _config(args)
     loops = None
@@ -194,7 +193,11 @@ def run(args: argparse.Namespace) -> int:
                              _load(args.align_from, "est", None, args.drop_duplicates), cfg)
         inputs["align_from"] = str(args.align_from)
     res = evaluate(gt, est, cfg, alignment=fixed)
-    events = read_events(Path(run_dir or est_path) / "frames.csv") if _is_run_dir(run_dir or est_path) else None
+    events = None
+    if _is_run_dir(run_dir or est_path):
+        from vio.health import read_events
+
+        events = read_events(Path(run_dir or est_path) / "frames.csv")
     picture = Path(run_dir or est_path) / "dense" / "occupancy.png"
     images = {"occupancy": picture.read_bytes()} if picture.is_file() else None
     rep = write_report(res, out, inputs=inputs, loops=loops, plots=not args.no_plots, events=events, images=images)

@@ -17,7 +17,7 @@ class Device(enum.Enum):
     """Where the TSDF is integrated."""
 
     CPU = "cpu"  # Open3D's VoxelBlockGrid (hashed 16^3 blocks, multithreaded CPU kernels)
-    CUDA = "cuda"  # the array TSDF of vio.dense.tsdf_array on CuPy (dense volume on the GPU)
+    CUDA = "cuda"  # the array TSDF of vio.dense.kernels on CuPy (dense volume on the GPU)
     NUMPY = "numpy"  # the same array TSDF on NumPy (slow; checks the CUDA code path without a GPU)
 
 
@@ -31,10 +31,17 @@ class DenseConfig:
         trunc_voxels: TSDF truncation distance in voxels (sdf is clipped to +-trunc_voxels * voxel_m).
         integrate_max_depth_m: depths beyond this are not fused into the TSDF (<= stereo.max_depth_m;
             the stereo error grows with the square of the depth).
+        near_depth_m, near_weight: depths up to ``near_depth_m`` count ``near_weight`` times in the TSDF
+            average, farther ones once (a coarse form of inverse-square weighting: near, precise depths
+            set the surface where they exist, far ones fill what only they saw). ``near_weight`` 1
+            weighs every depth alike.
         free_max_depth_m: free-space rays are cast to depths up to this (<= stereo.max_depth_m; they
-            stop ``trunc`` before the surface, so they tolerate more depth noise than the TSDF).
+            stop ``trunc`` before the surface, so they tolerate more depth noise than the TSDF); a
+            ray whose surface lies farther (up to ``stereo.max_depth_m``) clears its first
+            ``free_max_depth_m``.
         keyframe_stride: fuse every n-th keyframe.
-        mesh_min_weight: voxels observed fewer times are not meshed.
+        mesh_min_weight: voxels whose summed observation weight is smaller are not meshed (with the
+            defaults: two near observations, or one near and one far, or three far).
         device: cpu (Open3D), cuda (CuPy) or numpy (the CuPy code on the CPU).
         occupied_min_weight: a voxel is occupied when observed at least this often and the surface
             passes within half a voxel diagonal of its centre.
@@ -50,10 +57,12 @@ class DenseConfig:
     stereo: StereoDepthConfig = field(default_factory=StereoDepthConfig)
     voxel_m: float = 0.05
     trunc_voxels: float = 4.0
-    integrate_max_depth_m: float = 3.5
+    integrate_max_depth_m: float = 4.0
+    near_depth_m: float = 3.0
+    near_weight: int = 2
     free_max_depth_m: float = 5.0
     keyframe_stride: int = 1
-    mesh_min_weight: float = 2.0
+    mesh_min_weight: float = 3.0
     device: Device = Device.CPU
     occupied_min_weight: float = 2.0
     free_min_hits: int = 2
@@ -81,7 +90,9 @@ class DenseConfig:
         if not 0 < self.free_max_depth_m <= self.stereo.max_depth_m:
             raise ConfigError(f"dense.free_max_depth_m: must be in (0, stereo.max_depth_m="
                               f"{self.stereo.max_depth_m}], got {self.free_max_depth_m}")
-        for name in ("keyframe_stride", "ray_stride_px", "free_min_hits"):
+        if not self.near_depth_m > 0:
+            raise ConfigError(f"dense.near_depth_m: must be > 0, got {self.near_depth_m}")
+        for name in ("keyframe_stride", "ray_stride_px", "free_min_hits", "near_weight"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"dense.{name}: must be >= 1, got {getattr(self, name)}")
         if not self.band_max_m > self.band_min_m:

@@ -10,7 +10,9 @@ Open3D's VoxelBlockGrid, whose voxel centres are integer multiples of the voxel 
 The TSDF rule is Open3D's (``VoxelBlockGrid.integrate``): a voxel whose centre projects
 to pixel ``(floor(u), floor(v))`` inside the image with a valid depth ``d`` (0 < d <= depth_max)
 and camera depth ``z > 0`` gets ``sdf = d - z``; voxels with ``sdf < -trunc`` are skipped,
-otherwise ``tsdf <- (w tsdf + min(sdf, trunc) / trunc) / (w + 1)``, ``w <- w + 1``.
+otherwise ``tsdf <- (w tsdf + a min(sdf, trunc) / trunc) / (w + a)``, ``w <- w + a`` with the
+observation weight ``a = near_weight`` where ``d <= near_depth_m``, else 1 (Open3D's rule, a = 1,
+applied ``a`` times to the same depth gives exactly this update).
 Only the blocks Open3D allocates near surfaces are touched there; here every voxel of the
 volume is, which changes weights far in front of surfaces, not where the surface lies.
 """
@@ -50,7 +52,8 @@ def frustum_box(origin_index: np.ndarray, shape: tuple[int, ...], voxel_m: float
 
 
 def tsdf_update(xp: Any, tsdf: Any, weight: Any, origin_index: np.ndarray, voxel_m: float, depth: Any,
-                K: np.ndarray, T_C_W: np.ndarray, trunc_m: float, depth_max_m: float) -> None:
+                K: np.ndarray, T_C_W: np.ndarray, trunc_m: float, depth_max_m: float,
+                near_depth_m: float = 0.0, near_weight: float = 1.0) -> None:
     """Fuse one depth image into ``tsdf``/``weight`` (both (nx, ny, nz) float32, in place).
 
     Only the part of the volume inside the camera frustum's bounding box (up to ``depth_max_m +
@@ -60,6 +63,7 @@ def tsdf_update(xp: Any, tsdf: Any, weight: Any, origin_index: np.ndarray, voxel
         depth: (H, W) float32 depth z [m] of camera C, 0 where invalid.
         K: (3, 3) pinhole intrinsics [px]; T_C_W: (4, 4) world -> camera [m].
         trunc_m: truncation distance [m]; depth_max_m: larger depths are ignored [m].
+        near_depth_m, near_weight: depths up to ``near_depth_m`` [m] weigh ``near_weight``, others 1.
     """
     H, W = depth.shape
     box = frustum_box(origin_index, tsdf.shape, voxel_m, K, (W, H), np.linalg.inv(T_C_W), depth_max_m + trunc_m)
@@ -83,8 +87,9 @@ def tsdf_update(xp: Any, tsdf: Any, weight: Any, origin_index: np.ndarray, voxel
     sdf = d - zc
     ok = inside & (d > 0) & (d <= depth_max_m) & (sdf >= -trunc_m)
     s = xp.minimum(sdf, np.float32(trunc_m)) * np.float32(1.0 / trunc_m)
-    w_new = sub_w + 1.0
-    tsdf[box] = xp.where(ok, (sub_w * sub_t + s) / w_new, sub_t)
+    a = xp.where(d <= near_depth_m, np.float32(near_weight), np.float32(1.0))
+    w_new = sub_w + a
+    tsdf[box] = xp.where(ok, (sub_w * sub_t + a * s) / w_new, sub_t)
     weight[box] = xp.where(ok, w_new, sub_w)
 
 
@@ -93,9 +98,11 @@ def free_space_hits(xp: Any, hits: Any, origin_index: np.ndarray, voxel_m: float
                     stride_px: int) -> None:
     """Count free-space ray crossings into ``hits`` ((nx, ny, nz) int32, in place).
 
-    A ray through every ``stride_px``-th pixel with a valid depth (0 < d <= depth_max_m) is
-    sampled every ``voxel_m`` from the optical centre up to ``stop_before_m`` before the surface
-    point; each sample adds one to the voxel whose centre is nearest.
+    A ray through every ``stride_px``-th pixel with a valid depth (d > 0) is sampled every
+    ``voxel_m`` from the optical centre up to ``stop_before_m`` before the surface point, or up to
+    depth ``depth_max_m`` where the surface lies farther (a far surface, too noisy to map, still
+    shows that the space in front of it is empty); each sample adds one to the voxel whose centre
+    is nearest.
 
     Args:
         depth: (H, W) float32 depth z [m] of camera C, 0 where invalid.
@@ -107,10 +114,11 @@ def free_space_hits(xp: Any, hits: Any, origin_index: np.ndarray, voxel_m: float
     uu = (xp.arange(cols, dtype=xp.float32) * stride_px).reshape(1, -1)
     dx = ((uu - np.float32(K[0, 2])) / np.float32(K[0, 0])) * xp.ones_like(vv)
     dy = ((vv - np.float32(K[1, 2])) / np.float32(K[1, 1])) * xp.ones_like(uu)
-    valid = (d > 0) & (d <= depth_max_m)
+    valid = d > 0
     dx, dy, dz = dx[valid], dy[valid], d[valid]
     scale = xp.sqrt(dx * dx + dy * dy + 1.0)  # ray length per unit depth
-    length = dz * scale - np.float32(stop_before_m)  # free part of each ray [m]
+    # free part of each ray [m]: up to the margin before the surface, at most to the range limit
+    length = xp.minimum(dz * scale - np.float32(stop_before_m), np.float32(depth_max_m) * scale)
     n_max = int(np.ceil(float(length.max()) / voxel_m)) if length.size else 0
     if n_max <= 0:
         return

@@ -112,7 +112,7 @@ class _ArrayBackend:
         xp, cfg = self.xp, self.cfg
         d = xp.asarray(depth)
         tsdf_update(xp, self.tsdf, self.weight, self.origin, cfg.voxel_m, d, K, np.linalg.inv(T_W_C),
-                    cfg.trunc_m, cfg.integrate_max_depth_m)
+                    cfg.trunc_m, cfg.integrate_max_depth_m, cfg.near_depth_m, cfg.near_weight)
         free_space_hits(xp, self.hits, self.origin, cfg.voxel_m, d, K, T_W_C, cfg.trunc_m,
                         cfg.free_max_depth_m, cfg.ray_stride_px)
 
@@ -132,7 +132,8 @@ class _Open3DBackend:
         from vio.dense.tsdf_open3d import Open3DTSDF
 
         self.origin, self.shape, self.cfg = origin, shape, cfg
-        self.tsdf = Open3DTSDF(cfg.voxel_m, cfg.trunc_m, cfg.integrate_max_depth_m)
+        self.tsdf = Open3DTSDF(cfg.voxel_m, cfg.trunc_m, cfg.integrate_max_depth_m, cfg.near_depth_m,
+                               cfg.near_weight)
         self.hits = np.zeros(shape, np.int32)
 
     def integrate(self, depth: np.ndarray, K: np.ndarray, T_W_C: np.ndarray) -> None:

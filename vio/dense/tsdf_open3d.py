@@ -40,24 +40,44 @@ class Open3DTSDF:
     Args:
         voxel_m: voxel edge [m]; trunc_m: truncation distance [m] (a multiple of voxel_m);
         depth_max_m: larger depths are ignored [m].
+        near_depth_m, near_weight: depths up to ``near_depth_m`` [m] weigh ``near_weight`` (an integer)
+            in the running average, others 1. Open3D's integrator adds weight 1 per call, so the near
+            part of the image is integrated ``near_weight - 1`` more times: the same update as one
+            call of weight ``near_weight``.
     """
 
-    def __init__(self, voxel_m: float, trunc_m: float, depth_max_m: float) -> None:
+    def __init__(self, voxel_m: float, trunc_m: float, depth_max_m: float, near_depth_m: float = 0.0,
+                 near_weight: int = 1) -> None:
         self.voxel_m = float(voxel_m)
         self.trunc_voxels = float(trunc_m) / float(voxel_m)
         self.depth_max_m = float(depth_max_m)
+        self.near_depth_m = float(near_depth_m)
+        self.near_weight = int(near_weight)
         self.vbg = _grid(self.voxel_m)
 
     def integrate(self, depth: np.ndarray, K: np.ndarray, T_C_W: np.ndarray) -> None:
         """Fuse one (H, W) float32 depth image z [m] (0 invalid) of camera C at ``T_C_W`` (world -> camera)."""
+        depth = np.ascontiguousarray(depth, np.float32)
+        self._integrate_once(depth, K, T_C_W)
+        if self.near_weight > 1:
+            near = np.where(depth <= self.near_depth_m, depth, np.float32(0.0))
+            for _ in range(self.near_weight - 1):
+                self._integrate_once(near, K, T_C_W)
+
+    def _integrate_once(self, depth: np.ndarray, K: np.ndarray, T_C_W: np.ndarray) -> None:
         o3d, o3c = _o3d()
         if not np.any((depth > 0) & (depth <= self.depth_max_m)):
             return  # Open3D refuses an integration that touches no block
-        img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32)))
+        img = o3d.t.geometry.Image(o3c.Tensor(depth))
         Kt = o3c.Tensor(np.asarray(K, np.float64))
         Et = o3c.Tensor(np.asarray(T_C_W, np.float64))
-        blocks = self.vbg.compute_unique_block_coordinates(img, Kt, Et, 1.0, self.depth_max_m, self.trunc_voxels)
-        self.vbg.integrate(blocks, img, Kt, Et, 1.0, self.depth_max_m, self.trunc_voxels)
+        try:
+            blocks = self.vbg.compute_unique_block_coordinates(img, Kt, Et, 1.0, self.depth_max_m,
+                                                               self.trunc_voxels)
+            self.vbg.integrate(blocks, img, Kt, Et, 1.0, self.depth_max_m, self.trunc_voxels)
+        except RuntimeError as err:  # valid depths but too few to touch a block: nothing to fuse
+            if "No block is touched" not in str(err):
+                raise
 
     def block_count(self) -> int:
         """Allocated blocks (memory: 16^3 voxels x 8 bytes each)."""

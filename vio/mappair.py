@@ -1,0 +1,152 @@
+"""Map-then-localise benchmark pair (``vio bench map-synth-pair``, ``benchmarks/bench_map.py``).
+
+Session A maps a room; session B flies through the same room and is localised in A's map
+(``vio run B --map A``); B is also run alone. Sessions share one ground-truth world frame, so
+"B in A" is evaluated with the alignment fitted on A (``vio eval B --align-from A``), fitting
+nothing on B. Pairs (rendered once, cached in :func:`vio.sequences.cache_dir`):
+
+* synthetic: two ``vio synth --scene-seed 2001`` flights (A ``--seed 0``, B ``--seed 1``: another path,
+  other noise, starting elsewhere). Scene 2001 is not among the vocabulary's training rooms (1001-1004).
+* semi-real: the real V1_01 ground truth and IMU rendered in room 2001 (enclosing the whole flight):
+  A = seconds 0-S of V1_01, B = seconds S-2S (B starts in flight: moving initialisation).
+
+Each run is a ``vio run`` in its own process (``--config`` passed on). This is a benchmark: it
+measures and asserts nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+SCENE, OTHER_SCENE = 2001, 2002
+
+
+@dataclass(frozen=True)
+class MapPair:
+    """A named map-then-localise pair: ``semi_real`` or synthetic sessions of ``seconds`` [s] each."""
+
+    name: str
+    semi_real: bool = False
+    seconds: float = 60.0
+
+
+PAIRS: dict[str, MapPair] = {p.name: p for p in (MapPair("map-synth-pair"), MapPair("map-semireal-pair", True))}
+
+
+def session(seconds: float, seed: int, scene_seed: int, semi_start_s: float | None = None,
+            shared: Path | None = None) -> Path:
+    """A cached session folder: synthetic (``seed``) or semi-real V1_01 from ``semi_start_s`` [s]."""
+    from vio.datasets.synthetic import GENERATOR_VERSION, SynthConfig, generate
+    from vio.sequences import cache_dir, find_shared, v101_paths
+
+    if semi_start_s is None:
+        name = f"mapbench-synth-{seconds:g}s-seed{seed}-scene{scene_seed}-gen{GENERATOR_VERSION}"
+        cfg = SynthConfig(seconds=seconds, seed=seed, scene_seed=scene_seed)
+    else:
+        gt, imu = v101_paths(find_shared(shared))
+        name = f"mapbench-semireal-{seconds:g}s-start{semi_start_s:g}-scene{scene_seed}-gen{GENERATOR_VERSION}"
+        cfg = SynthConfig(seconds=seconds, seed=seed, scene_seed=scene_seed, start_s=semi_start_s,
+                          trajectory_tum=str(gt), imu_csv=str(imu))
+    folder = cache_dir() / name
+    if not (folder / "mav0" / "cam0" / "data.csv").is_file():
+        print(f"[map pair] rendering {name}", flush=True)
+        generate(folder, cfg)
+    return folder
+
+
+def sessions(pair: MapPair, shared: Path | None = None) -> tuple[Path, Path]:
+    """(session A, session B) folders of ``pair``."""
+    s = pair.seconds
+    if pair.semi_real:
+        return session(s, 0, SCENE, 0.0, shared), session(s, 0, SCENE, s, shared)
+    return session(s, 0, SCENE), session(s, 1, SCENE)
+
+
+def vio_run(dataset: Path, out: Path, *extra: str, config: Path | None = None) -> subprocess.CompletedProcess:
+    """``vio -q run DATASET --out OUT [extra] [--config]`` in its own process."""
+    cmd = [sys.executable, "-m", "vio", "-q", "run", str(dataset), "--out", str(out), *extra]
+    if config:
+        cmd += ["--config", str(config)]
+    print(f"[map pair] {' '.join(cmd)}", flush=True)
+    return subprocess.run(cmd, capture_output=True, text=True)
+
+
+def ate(dataset: Path, run_dir: Path, alignment: Any = None, file: str = "trajectory.txt") -> float:
+    """ATE RMSE [m] of ``run_dir/file`` after SE(3) alignment (fitted, or ``alignment`` as-is)."""
+    from vio.datasets.euroc import open_euroc
+    from vio.datasets.trajectory_io import read_tum
+    from vio.eval.config import Alignment, EvalConfig
+    from vio.eval.evaluate import evaluate
+
+    res = evaluate(open_euroc(dataset).ground_truth, read_tum(run_dir / file),
+                   EvalConfig(align=Alignment.SE3, rpe=(), segments_m=()), alignment=alignment)
+    return float(res.ate_stats()["rmse"])
+
+
+def run_pair(pair: MapPair, out: Path, shared: Path | None = None, config: Path | None = None) -> dict[str, Any]:
+    """Run A, B in A's map and B alone into ``out/{A,B_in_A,B_alone}``; evaluate; one row (JSON-able).
+
+    A failed run gives ``{"name", "failed": its last stderr line}``.
+    """
+    from vio.datasets.euroc import open_euroc
+    from vio.datasets.trajectory_io import read_tum
+    from vio.eval.config import Alignment, EvalConfig
+    from vio.eval.evaluate import alignment_of
+
+    a_ds, b_ds = sessions(pair, shared)
+    a_run, b_run, b_alone = out / "A", out / "B_in_A", out / "B_alone"
+    for ds, run_dir, extra in ((a_ds, a_run, ()), (b_ds, b_run, ("--map", str(a_run))), (b_ds, b_alone, ())):
+        proc = vio_run(ds, run_dir, *extra, config=config)
+        if proc.returncode != 0:
+            return {"name": pair.name, "failed": (proc.stderr.strip().splitlines() or ["(no message)"])[-1]}
+    al = alignment_of(open_euroc(a_ds).ground_truth, read_tum(a_run / "trajectory.txt"),
+                      EvalConfig(align=Alignment.SE3, rpe=(), segments_m=()))
+    st = json.loads((b_run / "stats.json").read_text())
+    m = st.get("map") or {}
+    reuse = (st.get("loop") or {}).get("reuse") or {}
+    return {
+        "name": pair.name, "semi_real": pair.semi_real, "seconds": pair.seconds, "A": str(a_ds), "B": str(b_ds),
+        "ate_A_m": ate(a_ds, a_run),
+        "ate_B_alone_m": ate(b_ds, b_alone),
+        "ate_B_in_A_with_A_alignment_m": ate(b_ds, b_run, al),
+        "ate_B_in_A_own_fit_m": ate(b_ds, b_run),
+        "ate_B_odometry_with_A_alignment_m": ate(b_ds, b_run, al, "trajectory_odom.txt"),
+        "B_relocalised": m.get("relocalised"),
+        "B_relocalisation": m.get("relocalisation"),
+        "B_map_matches": m.get("matches_accepted"),
+        "B_map_keyframes_used": m.get("map_keyframes_used"),
+        "B_map_keyframes": m.get("map_keyframes"),
+        "B_reuse_map_anchors": reuse.get("map_anchors"),
+        "B_loop_ms_cpu_per_kf": (st.get("loop") or {}).get("ms_total_cpu"),
+    }
+
+
+def format_pairs(rows: list[dict[str, Any]]) -> str:
+    """Markdown table of map-pair rows (ATE [cm]; relocalisation time after the first frame and the first keyframe)."""
+    head = ("| pair | B in A, A's alignment [cm] | A alone [cm] | B alone [cm] | B in A, own fit [cm] | "
+            "B odometry, A's alignment [cm] | relocalised after first frame / first keyframe [s] | "
+            "map matches / projection anchors |")
+    ncols = head.count("|") - 1
+    lines = [head, "|" + "|".join(["---"] * ncols) + "|"]
+    for r in rows:
+        if "failed" in r:
+            lines.append(f"| {r['name']} | FAILED: {r['failed']} |" + " |" * (ncols - 2))
+            continue
+        rel = r.get("B_relocalisation") or {}
+        when = ("not relocalised" if not r.get("B_relocalised") else
+                f"{_f(rel.get('after_start_s'), '.2f')} / {_f(rel.get('after_first_keyframe_s'), '.2f')}")
+        cm = [_f(None if r[k] is None else 100 * r[k], ".2f") for k in (
+            "ate_B_in_A_with_A_alignment_m", "ate_A_m", "ate_B_alone_m", "ate_B_in_A_own_fit_m",
+            "ate_B_odometry_with_A_alignment_m")]
+        lines.append(f"| {r['name']} | " + " | ".join(cm) + f" | {when} | {r.get('B_map_matches')} / "
+                     f"{r.get('B_reuse_map_anchors')} |")
+    return "\n".join(lines)
+
+
+def _f(v: float | None, fmt: str) -> str:
+    return "n/a" if v is None else format(v, fmt)
