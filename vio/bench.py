@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -102,20 +102,25 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     head = ("| sequence | frames | KFs | ATE se3 [m] | ATE posyaw [m] | ATE rot [deg] | RPE 1 m [m] | RTF | "
             "decode / frontend / backend [ms/frame] | peak RSS [MiB] | resets | "
             "RSS at 10 / 50 / 100 % [MiB] | CPU ms/frame first / last 10 % |")
+    return markdown_table(head, rows, _bench_row)
+
+
+def _bench_row(r: dict[str, Any]) -> str:
+    ms = r["ms_per_frame"]
+    per = " / ".join(f"{ms.get(k, float('nan')):.1f}" for k in ("decode", "frontend", "backend"))
+    rpe = "n/a" if r["rpe_1m_trans_m"] is None else f"{r['rpe_1m_trans_m']:.4f}"
+    return (f"| {r['name']} | {r['frames']} | {r['keyframes']} | {r['ate_se3_m']:.4f} | {r['ate_posyaw_m']:.4f} | "
+            f"{r['ate_rot_se3_deg']:.2f} | {rpe} | {r['real_time_factor']:.2f} | {per} | {r['peak_rss_mb']:.0f} | "
+            f"{r['resets']} | {_soak_cells(r.get('soak') or {})} |")
+
+
+def markdown_table(head: str, rows: list[dict[str, Any]], row: Callable[[dict[str, Any]], str]) -> str:
+    """A Markdown table: ``head`` (the header line), its separator, then ``row(r)`` for each row, or a
+    FAILED line for a row that holds ``failed``."""
     ncols = head.count("|") - 1
     lines = [head, "|" + "|".join(["---"] * ncols) + "|"]
     for r in rows:
-        if "failed" in r:
-            lines.append(f"| {r['name']} | FAILED: {r['failed']} |" + " |" * (ncols - 2))
-            continue
-        ms = r["ms_per_frame"]
-        per = " / ".join(f"{ms.get(k, float('nan')):.1f}" for k in ("decode", "frontend", "backend"))
-        rpe = "n/a" if r["rpe_1m_trans_m"] is None else f"{r['rpe_1m_trans_m']:.4f}"
-        lines.append(
-            f"| {r['name']} | {r['frames']} | {r['keyframes']} | {r['ate_se3_m']:.4f} | {r['ate_posyaw_m']:.4f} | "
-            f"{r['ate_rot_se3_deg']:.2f} | {rpe} | {r['real_time_factor']:.2f} | {per} | {r['peak_rss_mb']:.0f} | "
-            f"{r['resets']} | {_soak_cells(r.get('soak') or {})} |"
-        )
+        lines.append(f"| {r['name']} | FAILED: {r['failed']} |" + " |" * (ncols - 2) if "failed" in r else row(r))
     return "\n".join(lines)
 
 

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vio.bench import markdown_table
+
 SCENE, OTHER_SCENE = 2001, 2002
 
 
@@ -131,21 +133,18 @@ def format_pairs(rows: list[dict[str, Any]]) -> str:
     head = ("| pair | B in A, A's alignment [cm] | A alone [cm] | B alone [cm] | B in A, own fit [cm] | "
             "B odometry, A's alignment [cm] | relocalised after first frame / first keyframe [s] | "
             "map matches / projection anchors |")
-    ncols = head.count("|") - 1
-    lines = [head, "|" + "|".join(["---"] * ncols) + "|"]
-    for r in rows:
-        if "failed" in r:
-            lines.append(f"| {r['name']} | FAILED: {r['failed']} |" + " |" * (ncols - 2))
-            continue
-        rel = r.get("B_relocalisation") or {}
-        when = ("not relocalised" if not r.get("B_relocalised") else
-                f"{_f(rel.get('after_start_s'), '.2f')} / {_f(rel.get('after_first_keyframe_s'), '.2f')}")
-        cm = [_f(None if r[k] is None else 100 * r[k], ".2f") for k in (
-            "ate_B_in_A_with_A_alignment_m", "ate_A_m", "ate_B_alone_m", "ate_B_in_A_own_fit_m",
-            "ate_B_odometry_with_A_alignment_m")]
-        lines.append(f"| {r['name']} | " + " | ".join(cm) + f" | {when} | {r.get('B_map_matches')} / "
-                     f"{r.get('B_reuse_map_anchors')} |")
-    return "\n".join(lines)
+    return markdown_table(head, rows, _pair_row)
+
+
+def _pair_row(r: dict[str, Any]) -> str:
+    rel = r.get("B_relocalisation") or {}
+    when = ("not relocalised" if not r.get("B_relocalised") else
+            f"{_f(rel.get('after_start_s'), '.2f')} / {_f(rel.get('after_first_keyframe_s'), '.2f')}")
+    cm = [_f(None if r[k] is None else 100 * r[k], ".2f") for k in (
+        "ate_B_in_A_with_A_alignment_m", "ate_A_m", "ate_B_alone_m", "ate_B_in_A_own_fit_m",
+        "ate_B_odometry_with_A_alignment_m")]
+    return (f"| {r['name']} | " + " | ".join(cm) + f" | {when} | {r.get('B_map_matches')} / "
+            f"{r.get('B_reuse_map_anchors')} |")
 
 
 def _f(v: float | None, fmt: str) -> str:
