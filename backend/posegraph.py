@@ -32,6 +32,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from vio.errors import EstimatorError
+from vio.geometry import rotation_angle_rad
 from vio.types import LoopConstraint, Trajectory
 
 from .config import PoseGraphConfig, RobustMode
@@ -66,7 +67,7 @@ def X(k: int) -> int:
 def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, cfg: PoseGraphConfig) -> np.ndarray:
     """(6,) std (rot [rad], trans [m]) of the odometry edge between (4, 4) poses ``T_a``, ``T_b``."""
     T_ab = np.linalg.inv(T_a) @ T_b
-    angle = float(np.arccos(np.clip((np.trace(T_ab[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    angle = rotation_angle_rad(T_ab[:3, :3])
     dist = float(np.linalg.norm(T_ab[:3, 3]))
     r = cfg.odom_rot_sigma_rad + cfg.odom_rot_sigma_per_rad * angle
     t = cfg.odom_trans_sigma_m + cfg.odom_trans_sigma_per_m * dist

@@ -40,8 +40,10 @@ import cv2
 import numpy as np
 
 from vio.configtools import require
+from vio.geometry import rotation_angle_rad
 from vio.frontend.orbdesc import describe, extra_corners, make_descriptor
 from vio.frontend.placedb import Database, InvertedIndex, KeyframeFeatures, l1_score
+from vio.frontend.pnp import intrinsics, refine_checked, usac_pnp
 from vio.frontend.projmatch import MapReuseConfig
 from vio.frontend.vocabulary import DEFAULT_PATH, Vocabulary
 from vio.stats import summarize
@@ -164,7 +166,7 @@ class LoopDetector:
         self._orb = make_descriptor(self.cfg.descriptor_patch_px)
         self._fast = cv2.FastFeatureDetector_create(self.cfg.extra_fast_threshold, nonmaxSuppression=True)
         self._d_min = camera.disparity(self.cfg.max_depth_m)  # smallest disparity of a 3-D point [px]
-        self._K = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], np.float64)
+        self._K = intrinsics(camera)
         self._T_B_Rl = np.asarray(camera.T_B_Rl, np.float64)
         self._own = Database(InvertedIndex(self.voc.num_words))
         self._map: Database | None = None
@@ -350,7 +352,7 @@ class LoopDetector:
             return None, n_back, "reverse PnP failed"
         D = T_mq @ T_qm
         if (np.linalg.norm(D[:3, 3]) > cfg.max_pose_disagreement_m
-                or np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))) > cfg.max_pose_disagreement_deg):
+                or np.degrees(rotation_angle_rad(D[:3, :3])) > cfg.max_pose_disagreement_deg):
             return None, n, "forward and reverse PnP disagree"
         return T_mq, min(n, n_back), "verified"
 
@@ -379,7 +381,11 @@ class LoopDetector:
 
         Without ``guess_T_m_q`` (4, 4) the pose comes from PnP RANSAC; with it, the matches
         within ``2 * ransac_reprojection_px`` of their projection under the guess start the
-        refinement. Then: LM refinement, inliers, reprojection and image-spread checks.
+        refinement. Then: LM refinement, inliers, reprojection and image-spread checks
+        (:func:`vio.frontend.pnp.refine_checked`). The RANSAC is OpenCV's USAC
+        (:func:`vio.frontend.pnp.usac_pnp`): measured against ``SOLVEPNP_AP3P`` / ``EPNP`` RANSAC on the
+        candidates of a semi-real V1_01 run, 2x faster at the same 200 iterations and more candidates
+        reach the inlier minimum (``ransac_max_iterations``, ``ransac_confidence``).
         """
         cfg = self.cfg
         qi, mi = self._matches(q, m)
@@ -388,7 +394,8 @@ class LoopDetector:
         obj = m.p_Rl[mi].astype(np.float64)
         img = q.uv[qi].astype(np.float64)
         if guess_T_m_q is None:
-            ok, rvec, tvec, inl = self._ransac(obj, img)
+            ok, rvec, tvec, inl = usac_pnp(obj, img, self._K, cfg.ransac_reprojection_px, cfg.ransac_max_iterations,
+                                           cfg.ransac_confidence, self._seed)
             if not ok or inl is None or len(inl) < cfg.min_inliers:
                 return None, 0 if inl is None else len(inl), "too few PnP inliers"
             inl = inl.reshape(-1)
@@ -399,45 +406,14 @@ class LoopDetector:
             inl = np.flatnonzero(np.linalg.norm(proj.reshape(-1, 2) - img, axis=1) < 2 * cfg.ransac_reprojection_px)
             if len(inl) < cfg.min_inliers:
                 return None, len(inl), "too few PnP inliers"
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self._K, None, rvec, tvec)
-        proj, _ = cv2.projectPoints(obj, rvec, tvec, self._K, None)
-        err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
-        inl = np.flatnonzero(err < cfg.ransac_reprojection_px)
-        if len(inl) < cfg.min_inliers:
-            return None, len(inl), "too few PnP inliers"
-        if float(err[inl].mean()) > cfg.max_mean_reprojection_px:
-            return None, len(inl), "reprojection error too large"
-        cells = np.unique((np.clip(img[inl, 0] / self.camera.width * 4, 0, 3).astype(int) * 4
-                           + np.clip(img[inl, 1] / self.camera.height * 4, 0, 3).astype(int)))
-        if len(cells) < cfg.min_inlier_cells:
-            return None, len(inl), "inliers cover too little of the image"
-        T_Rq_Rm = np.eye(4)
-        T_Rq_Rm[:3, :3] = cv2.Rodrigues(rvec)[0]
-        T_Rq_Rm[:3, 3] = tvec.reshape(3)
+        T_Rq_Rm, inl, why = refine_checked(obj, img, self._K, rvec, tvec, inl, (self.camera.width, self.camera.height),
+                                           cfg.ransac_reprojection_px, cfg.min_inliers, cfg.max_mean_reprojection_px,
+                                           cfg.min_inlier_cells)
+        if T_Rq_Rm is None:
+            return None, len(inl), why
         T_Rm_Rq = np.linalg.inv(T_Rq_Rm)
         T_match_query = self._T_B_Rl @ T_Rm_Rq @ np.linalg.inv(self._T_B_Rl)
         return T_match_query, int(len(inl)), "verified"
-
-    def _ransac(self, obj: np.ndarray, img: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray | None]:
-        """OpenCV's USAC PnP (P3P samples, MSAC score, seeded): (ok, rvec, tvec, (K, 1) inlier indices).
-
-        Measured against ``SOLVEPNP_AP3P`` / ``EPNP`` RANSAC on the candidates of a semi-real V1_01
-        run: 2x faster at the same 200 iterations and more candidates reach the inlier minimum.
-        Iterations and confidence: ``ransac_max_iterations``, ``ransac_confidence``.
-        """
-        p = cv2.UsacParams()
-        p.maxIterations = self.cfg.ransac_max_iterations
-        p.threshold = self.cfg.ransac_reprojection_px
-        p.confidence = self.cfg.ransac_confidence
-        p.sampler = cv2.SAMPLING_UNIFORM
-        p.score = cv2.SCORE_METHOD_MSAC
-        p.loMethod = cv2.LOCAL_OPTIM_NULL
-        p.randomGeneratorState = self._seed
-        try:
-            ok, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, self._K, None, params=p)
-        except cv2.error:
-            return False, np.zeros(3), np.zeros(3), None
-        return bool(ok), rvec, tvec, inl
 
     # ------------------------------------------------------------------ statistics
     def stats(self) -> dict:

@@ -19,11 +19,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
 from vio.configtools import require
+from vio.frontend.pnp import intrinsics, refine_checked, usac_pnp
+from vio.geometry import rotation_angle_rad
 from vio.types import RectifiedStereoCamera
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.int32)
@@ -45,6 +46,8 @@ class MapReuseConfig:
         ratio_test: best / second-best distance in the search window must be below this.
         min_inliers, min_inlier_cells, ransac_reprojection_px, max_mean_reprojection_px: PnP checks, as
             the loop closer's (inliers, occupied cells of a 4 x 4 grid, inlier threshold and mean [px]).
+        ransac_max_iterations, ransac_confidence: the PnP RANSAC's (OpenCV USAC) iteration cap and success
+            probability.
         max_correction_m, max_correction_deg: largest accepted difference between the verified and
             the predicted pose [m], [deg].
         sigma_rot_rad, sigma_trans_m: constraint standard deviation at ``min_inliers`` inliers,
@@ -65,6 +68,8 @@ class MapReuseConfig:
     min_inlier_cells: int = 5
     ransac_reprojection_px: float = 2.0
     max_mean_reprojection_px: float = 1.2
+    ransac_max_iterations: int = 200
+    ransac_confidence: float = 0.999
     max_correction_m: float = 0.10
     max_correction_deg: float = 2.0
     sigma_rot_rad: float = 0.01
@@ -74,7 +79,9 @@ class MapReuseConfig:
     def __post_init__(self) -> None:
         s = "loop.reuse"
         require(s, self, ("min_age_s",), lambda v: v >= 0, ">= 0")
-        require(s, self, ("max_keyframes", "optimize_every_keyframes"), lambda v: v >= 1, ">= 1")
+        require(s, self, ("max_keyframes", "optimize_every_keyframes", "ransac_max_iterations"), lambda v: v >= 1,
+                ">= 1")
+        require(s, self, ("ransac_confidence",), lambda v: 0 < v < 1, "in (0, 1)")
         require(s, self, ("min_inliers",), lambda v: v >= 6, ">= 6 (PnP)")
         require(s, self, ("min_inlier_cells",), lambda v: 1 <= v <= 16, "in [1, 16] (cells of a 4 x 4 grid)")
         require(s, self, ("max_hamming",), lambda v: 0 <= v <= 256, "in [0, 256] bits")
@@ -171,39 +178,18 @@ def verify_pose(camera: RectifiedStereoCamera, p_W: np.ndarray, uv: np.ndarray, 
     T_Rp_W = np.linalg.inv(T_W_Rp)
     obj = np.asarray(p_W, np.float64) @ T_Rp_W[:3, :3].T + T_Rp_W[:3, 3]
     img = np.asarray(uv, np.float64)
-    K = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], np.float64)
-    p = cv2.UsacParams()
-    p.maxIterations = 200
-    p.threshold = cfg.ransac_reprojection_px
-    p.confidence = 0.999
-    p.sampler = cv2.SAMPLING_UNIFORM
-    p.score = cv2.SCORE_METHOD_MSAC
-    p.loMethod = cv2.LOCAL_OPTIM_NULL
-    p.randomGeneratorState = seed
-    try:
-        ok, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, params=p)
-    except cv2.error:
-        ok, inl = False, None
+    K = intrinsics(camera)
+    ok, rvec, tvec, inl = usac_pnp(obj, img, K, cfg.ransac_reprojection_px, cfg.ransac_max_iterations,
+                                   cfg.ransac_confidence, seed)
     if not ok or inl is None or len(inl) < cfg.min_inliers:
         return None, none, "too few PnP inliers"
-    inl = inl.reshape(-1)
-    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, None)
-    err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
-    inl = np.flatnonzero(err < cfg.ransac_reprojection_px)
-    if len(inl) < cfg.min_inliers:
-        return None, inl, "too few PnP inliers"
-    if float(err[inl].mean()) > cfg.max_mean_reprojection_px:
-        return None, inl, "reprojection error too large"
-    cells = np.unique(np.clip(img[inl, 0] / camera.width * 4, 0, 3).astype(int) * 4
-                      + np.clip(img[inl, 1] / camera.height * 4, 0, 3).astype(int))
-    if len(cells) < cfg.min_inlier_cells:
-        return None, inl, "inliers cover too little of the image"
-    T_Rq_Rp = np.eye(4)  # the query camera from the predicted camera
-    T_Rq_Rp[:3, :3] = cv2.Rodrigues(rvec)[0]
-    T_Rq_Rp[:3, 3] = tvec.reshape(3)
+    T_Rq_Rp, inl, why = refine_checked(obj, img, K, rvec, tvec, inl.reshape(-1), (camera.width, camera.height),
+                                       cfg.ransac_reprojection_px, cfg.min_inliers, cfg.max_mean_reprojection_px,
+                                       cfg.min_inlier_cells)  # the query camera from the predicted camera
+    if T_Rq_Rp is None:
+        return None, inl, why
     T_Rp_Rq = np.linalg.inv(T_Rq_Rp)
-    angle = np.degrees(np.arccos(np.clip((np.trace(T_Rp_Rq[:3, :3]) - 1) / 2, -1, 1)))
+    angle = np.degrees(rotation_angle_rad(T_Rp_Rq[:3, :3]))
     if np.linalg.norm(T_Rp_Rq[:3, 3]) > cfg.max_correction_m or angle > cfg.max_correction_deg:
         return None, inl, "correction larger than a small step"
     return T_W_Rp @ T_Rp_Rq @ np.linalg.inv(camera.T_B_Rl), inl, "verified"

@@ -37,3 +37,8 @@ def rigid_inverse(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ t
     return out
+
+
+def rotation_angle_rad(R: np.ndarray) -> float:
+    """Angle [rad] of a (3, 3) rotation matrix (from its trace, clipped against rounding)."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))

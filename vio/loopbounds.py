@@ -29,6 +29,7 @@ import numpy as np
 
 from vio.configtools import require
 from vio.frontend.loop import LoopResult
+from vio.geometry import rotation_angle_rad
 from vio.types import KeyframeState, LoopConstraint
 
 
@@ -56,10 +57,6 @@ class LoopBoundsConfig:
         s = "loop_bounds"
         require(s, self, ("cull_after_loop_kf", "posegraph_window_kf"), lambda v: v >= 0, ">= 0")
         require(s, self, ("cull_max_distance_m", "cull_max_angle_deg"), lambda v: v > 0, "> 0")
-
-
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 class KeyframeCuller:
@@ -123,7 +120,8 @@ class KeyframeCuller:
         T_map_k = T_map_m @ lc.T_match_query @ np.linalg.inv(states[lc.query_kf].T_W_B) @ states[kf].T_W_B
         T = np.stack([v for v in self._kept.values() if v is not None])
         near = np.flatnonzero(np.linalg.norm(T[:, :3, 3] - T_map_k[:3, 3], axis=1) <= self.cfg.cull_max_distance_m)
-        return any(_angle_deg(T[j, :3, :3].T @ T_map_k[:3, :3]) <= self.cfg.cull_max_angle_deg for j in near)
+        return any(np.degrees(rotation_angle_rad(T[j, :3, :3].T @ T_map_k[:3, :3])) <= self.cfg.cull_max_angle_deg
+                   for j in near)
 
     def stats(self) -> dict:
         """``stats.json`` entries: keyframes kept in the place database and culled (by which test)."""

@@ -125,12 +125,11 @@ class LoopClosure:
         ``keyframe_poses`` returns the current odometry keyframe states (all keyframes, index order).
         """
         self.kf_t_ns[kf] = int(t_ns)
+        loop = self.collect(keyframe_poses)
         # until relocalised in a prior map, the first keyframes are processed at once (not one keyframe late)
         if self._executor is None or (self.prior_map is not None and self.relocalised is None
                                       and kf <= self.detector.cfg.consistency):
-            loop = self.collect(keyframe_poses)
             return self._apply(kf, self.detector.process(kf, t_ns, left, obs), keyframe_poses) or loop
-        loop = self.collect(keyframe_poses)
         self._pending = (kf, self._executor.submit(self.detector.process, kf, t_ns, left, obs))
         return loop
 
