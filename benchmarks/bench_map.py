@@ -92,7 +92,6 @@ def main() -> int:
         print(json.dumps(rows, indent=2))
         return 1
     a_run = out / "A"
-    m = json.loads((out / "B_in_A" / "stats.json").read_text())["map"]
     a_map = load_map(a_run)
     rows["A_keyframes"] = a_map.num_keyframes
     rows["A_map_bytes_per_keyframe"] = (a_run / "map" / ARRAYS).stat().st_size / a_map.num_keyframes
@@ -114,9 +113,13 @@ def main() -> int:
     rows["load"] = load_benchmark(a_map, args.load_minutes, out / "map_10min", int(read_tum(a_run / "trajectory.txt").t_ns[0]))
     rows["cpu_s_this_process"] = time.process_time() - cpu  # the runs are child processes: not included
     ok_ate = rows["ate_B_in_A_with_A_alignment_m"] <= min(0.015, rows["ate_A_m"] + rows["ate_B_alone_m"])
-    rel = m["relocalisation"] or {}
-    rows["targets"] = {"relocalised_within_1s_of_the_first_frame": (rel.get("after_start_s") or 99) <= 1.0,
-                       "relocalised_within_1s_of_the_first_estimate": (rel.get("after_first_keyframe_s") or 99) <= 1.0,
+    rel = rows["B_relocalisation"] or {}  # 0.0 s is a success: test for None, not falsiness
+
+    def within_1s(key: str) -> bool:
+        return rel.get(key) is not None and rel[key] <= 1.0
+
+    rows["targets"] = {"relocalised_within_1s_of_the_first_frame": within_1s("after_start_s"),
+                       "relocalised_within_1s_of_the_first_estimate": within_1s("after_first_keyframe_s"),
                        "ate": bool(ok_ate), "other_room_refused": not om["relocalised"],
                        "load_under_1s": rows["load"]["load_wall_s"] < 1.0}
     (out / "bench_map.json").write_text(json.dumps(rows, indent=2) + "\n")

@@ -205,7 +205,9 @@ class EurocSequence:
         Where the IMU has a gap (:attr:`StreamStats.gaps`) or does not reach, nothing is
         interpolated across it: the batch holds only the real samples of the interval
         (None if there are none), so the estimator sees the hole. The right images are
-        decoded at their first read (the frontend matches stereo on keyframes only).
+        decoded at their first read (the frontend matches stereo on keyframes only), unless a
+        decoding thread calls ``StereoFrame.decode_right`` ahead (the pipeline with two threads
+        does: it spends the second core's time to keep the decode off the tracking thread).
         """
         gap_ns = imu_gap_threshold_ns(self.imu.t_ns) if self.has_imu else 0.0
         prev: int | None = None

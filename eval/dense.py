@@ -134,16 +134,18 @@ def visible(points: np.ndarray, tri: np.ndarray, T_W_C: np.ndarray, K: np.ndarra
     seen = np.zeros(len(points), bool)
     for T in T_W_C:
         todo = np.flatnonzero(~seen)
-        ok = _in_view(points[todo], T, K, size, min_depth_m, max_depth_m)
+        p = points[todo]
+        ok = _in_view(p, T, K, size, min_depth_m, max_depth_m)
         T1 = None if T_C_C1 is None else T @ T_C_C1
         if T1 is not None:
-            ok &= _in_view(points[todo], T1, K, size, 0.0, np.inf)
+            ok &= _in_view(p, T1, K, size, 0.0, np.inf)
         cand = todo[ok]
         for s in range(0, len(cand), chunk):
             part = cand[s : s + chunk]
             clear = ~_segment_blocked(T[:3, 3], points[part], tri)
-            if T1 is not None:
-                clear &= ~_segment_blocked(T1[:3, 3], points[part], tri)
+            if T1 is not None:  # the second centre only for points the first one sees
+                c = np.flatnonzero(clear)
+                clear[c] = ~_segment_blocked(T1[:3, 3], points[part[c]], tri)
             seen[part] = clear
     return seen
 

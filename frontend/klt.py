@@ -90,10 +90,12 @@ def track_temporal(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_gues
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     uv_prev = np.ascontiguousarray(uv_prev, dtype=np.float32)
     uv_guess = np.asarray(uv_guess, np.float32)
-    fine = np.zeros(n, bool) if mature is None or not predicted else np.asarray(mature, bool)
+    # with klt_tracked_levels == klt_levels (the default) mature tracks get nothing a retry could change
+    fine = (np.asarray(mature, bool) if mature is not None and predicted and cfg.klt_tracked_levels != cfg.klt_levels
+            else np.zeros(n, bool))
     uv_cur, ok = _forward_backward(img_prev, img_cur, uv_prev, uv_guess, cfg, size_wh, predicted, fine)
     failed = fine & ~ok
-    if failed.any() and failed.sum() > cfg.klt_retry_fraction * fine.sum():
+    if failed.sum() > cfg.klt_retry_fraction * fine.sum():
         uv_cur[failed], ok[failed] = _forward_backward(img_prev, img_cur, uv_prev[failed], uv_guess[failed], cfg,
                                                        size_wh, predicted, np.zeros(int(failed.sum()), bool))
     return uv_cur, ok
