@@ -37,7 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from vio.datasets.trajectory_io import read_tum
-from vio.mappair import OTHER_SCENE, MapPair, run_pair, session, vio_run
+from vio.bench import last_stderr_line, vio_run
+from vio.mappair import OTHER_SCENE, PAIR_LABEL, MapPair, run_pair, session
 from vio.mapstore import ARRAYS, VioMap, load_map, save_map
 
 
@@ -98,15 +99,17 @@ def main() -> int:
 
     other_ds = session(args.seconds / 2, 3, OTHER_SCENE)
     rows["other"] = str(other_ds)
-    vio_run(other_ds, out / "other_in_A", "--map", str(a_run), config=args.config)
+    vio_run(other_ds, out / "other_in_A", "--map", str(a_run), config=args.config, label=PAIR_LABEL)
     om = json.loads((out / "other_in_A" / "stats.json").read_text())["map"]
     rows["other_room_relocalised"] = om["relocalised"]
     rows["other_room_rejections"] = om["recognition"]["rejections"]
-    req = vio_run(other_ds, out / "other_in_A_required", "--map", str(a_run), "--require-map", config=args.config)
-    rows["other_room_require_map"] = (f"refused (exit {req.returncode}): {req.stderr.strip().splitlines()[-1]}"
+    req = vio_run(other_ds, out / "other_in_A_required", "--map", str(a_run), "--require-map", config=args.config,
+                  label=PAIR_LABEL)
+    rows["other_room_require_map"] = (f"refused (exit {req.returncode}): {last_stderr_line(req)}"
                                       if req.returncode else "ran (unexpected)")
 
-    vio_run(Path(rows["B"]), out / "B_update", "--map", str(a_run), "--update-map", config=args.config)
+    vio_run(Path(rows["B"]), out / "B_update", "--map", str(a_run), "--update-map", config=args.config,
+            label=PAIR_LABEL)
     merged = load_map(out / "B_update")
     rows["merged_keyframes"] = merged.num_keyframes
     rows["merged_sessions"] = len(merged.sessions)

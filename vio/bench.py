@@ -57,13 +57,9 @@ def run_bench(names: Sequence[str], out: Path, shared: Path | None = None, confi
         seq = SEQUENCES[name]
         dataset, gt_override = bench_dataset(seq, shared_dir)
         run_dir = Path(out) / name
-        cmd = [sys.executable, "-m", "vio", "-q", "run", str(dataset), "--out", str(run_dir)]
-        if config:
-            cmd += ["--config", str(config)]
-        print(f"[bench] {name}: {' '.join(cmd)}", flush=True)
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = vio_run(dataset, run_dir, config=config, label=f"[bench] {name}:")
         if proc.returncode != 0:
-            err = (proc.stderr.strip().splitlines() or ["(no message)"])[-1]
+            err = last_stderr_line(proc)
             rows.append({"name": name, "failed": err})
             print(f"[bench] {name}: FAILED: {err}", flush=True)
             continue
@@ -95,6 +91,21 @@ def run_bench(names: Sequence[str], out: Path, shared: Path | None = None, confi
     (Path(out) / "bench.json").write_text(json.dumps(rows, indent=2) + "\n")
     (Path(out) / "bench.md").write_text(table + "\n")
     return rows
+
+
+def vio_run(dataset: Path, out: Path, *extra: str, config: Path | None = None,
+            label: str = "[bench]") -> subprocess.CompletedProcess:
+    """``vio -q run DATASET --out OUT [extra] [--config CONFIG]`` in its own process (printed after ``label``)."""
+    cmd = [sys.executable, "-m", "vio", "-q", "run", str(dataset), "--out", str(out), *extra]
+    if config:
+        cmd += ["--config", str(config)]
+    print(f"{label} {' '.join(cmd)}", flush=True)
+    return subprocess.run(cmd, capture_output=True, text=True)
+
+
+def last_stderr_line(proc: subprocess.CompletedProcess) -> str:
+    """The last line a finished child wrote to stderr (its one-line error), or "(no message)"."""
+    return (proc.stderr.strip().splitlines() or ["(no message)"])[-1]
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:

@@ -17,15 +17,14 @@ measures and asserts nothing.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vio.bench import markdown_table
+from vio.bench import last_stderr_line, markdown_table, vio_run
 
 SCENE, OTHER_SCENE = 2001, 2002
+PAIR_LABEL = "[map pair]"  # prefix of the printed commands
 
 
 @dataclass(frozen=True)
@@ -69,15 +68,6 @@ def sessions(pair: MapPair, shared: Path | None = None) -> tuple[Path, Path]:
     return session(s, 0, SCENE), session(s, 1, SCENE)
 
 
-def vio_run(dataset: Path, out: Path, *extra: str, config: Path | None = None) -> subprocess.CompletedProcess:
-    """``vio -q run DATASET --out OUT [extra] [--config]`` in its own process."""
-    cmd = [sys.executable, "-m", "vio", "-q", "run", str(dataset), "--out", str(out), *extra]
-    if config:
-        cmd += ["--config", str(config)]
-    print(f"[map pair] {' '.join(cmd)}", flush=True)
-    return subprocess.run(cmd, capture_output=True, text=True)
-
-
 def ate(dataset: Path, run_dir: Path, alignment: Any = None, file: str = "trajectory.txt") -> float:
     """ATE RMSE [m] of ``run_dir/file`` after SE(3) alignment (fitted, or ``alignment`` as-is)."""
     from vio.datasets.euroc import open_euroc
@@ -103,9 +93,9 @@ def run_pair(pair: MapPair, out: Path, shared: Path | None = None, config: Path 
     a_ds, b_ds = sessions(pair, shared)
     a_run, b_run, b_alone = out / "A", out / "B_in_A", out / "B_alone"
     for ds, run_dir, extra in ((a_ds, a_run, ()), (b_ds, b_run, ("--map", str(a_run))), (b_ds, b_alone, ())):
-        proc = vio_run(ds, run_dir, *extra, config=config)
+        proc = vio_run(ds, run_dir, *extra, config=config, label=PAIR_LABEL)
         if proc.returncode != 0:
-            return {"name": pair.name, "failed": (proc.stderr.strip().splitlines() or ["(no message)"])[-1]}
+            return {"name": pair.name, "failed": last_stderr_line(proc)}
     al = alignment_of(open_euroc(a_ds).ground_truth, read_tum(a_run / "trajectory.txt"),
                       EvalConfig(align=Alignment.SE3, rpe=(), segments_m=()))
     st = json.loads((b_run / "stats.json").read_text())
