@@ -27,7 +27,7 @@ import numpy as np
 from vio.errors import EstimatorError
 from vio.types import LoopConstraint
 
-from .posegraph import PoseGraphConfig, RobustMode, X, odometry_sigmas, robust_optimize
+from .posegraph import PoseGraphConfig, X, constraint_noise, odometry_edge_sigmas, robust_optimize
 
 GAUGE_SIGMA = 10.0  # [rad] and [m]: std of the gauge prior on the first keyframe
 
@@ -91,23 +91,15 @@ def optimize_in_map(T_odom_B: np.ndarray, loops: Sequence[LoopConstraint], ancho
         values.insert(X(k), gtsam.Pose3(init[k]))
     graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(init[0]), gtsam.noiseModel.Isotropic.Sigma(6, GAUGE_SIGMA)))
     for k in range(n - 1):
-        sig = weak_edges[k] if weak_edges and k in weak_edges else odometry_sigmas(T[k], T[k + 1], cfg)
-        noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(odometry_edge_sigmas(T, k, cfg, weak_edges))
         graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), gtsam.Pose3(np.linalg.inv(T[k]) @ T[k + 1]), noise))
     n_known = graph.size()
 
-    def robust(cov: np.ndarray | None) -> gtsam.noiseModel.Base:
-        cov = np.diag([1e-4] * 3 + [1e-3] * 3) if cov is None else np.asarray(cov, np.float64)
-        noise = gtsam.noiseModel.Gaussian.Covariance(cov)
-        if cfg.robust is RobustMode.HUBER:
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k), noise)
-        return noise
-
     for lc in loops:
         graph.add(gtsam.BetweenFactorPose3(X(lc.match_kf), X(lc.query_kf), gtsam.Pose3(lc.T_match_query),
-                                           robust(lc.covariance)))
+                                           constraint_noise(lc.covariance, cfg)))
     for a in anchors:
-        graph.add(gtsam.PriorFactorPose3(X(a.query_kf), gtsam.Pose3(a.T_map_B), robust(a.covariance)))
+        graph.add(gtsam.PriorFactorPose3(X(a.query_kf), gtsam.Pose3(a.T_map_B), constraint_noise(a.covariance, cfg)))
     m = len(loops) + len(anchors)
     weights = np.ones(m)
     est, w = robust_optimize(graph, values, n_known, cfg, "map pose graph")

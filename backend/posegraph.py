@@ -74,6 +74,23 @@ def odometry_sigmas(T_a: np.ndarray, T_b: np.ndarray, cfg: PoseGraphConfig) -> n
     return np.array([r, r, r, t, t, t])
 
 
+def odometry_edge_sigmas(T: np.ndarray, k: int, cfg: PoseGraphConfig,
+                         weak_edges: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
+    """(6,) std of odometry edge k (keyframe k -> k + 1 of the (N, 4, 4) poses ``T``): ``weak_edges[k]`` where
+    given, else :func:`odometry_sigmas`."""
+    return weak_edges[k] if weak_edges and k in weak_edges else odometry_sigmas(T[k], T[k + 1], cfg)
+
+
+def constraint_noise(cov: np.ndarray | None, cfg: PoseGraphConfig) -> gtsam.noiseModel.Base:
+    """Noise of a loop or map anchor with (6, 6) covariance ``cov`` (GTSAM order rot, trans; None: the
+    ``default_loop_*_var`` diagonal), wrapped in a Huber kernel in ``RobustMode.HUBER``."""
+    cov = np.diag([cfg.default_loop_rot_var_rad2] * 3 + [cfg.default_loop_trans_var_m2] * 3) if cov is None else cov
+    noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, np.float64))
+    if cfg.robust is RobustMode.HUBER:
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k), noise)
+    return noise
+
+
 def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequence[LoopConstraint],
                         cfg: PoseGraphConfig | None = None, initial: np.ndarray | None = None,
                         weak_edges: Mapping[int, np.ndarray] | None = None) -> PoseGraphResult:
@@ -106,16 +123,12 @@ def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequ
     graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(init[0]), gtsam.noiseModel.Isotropic.Sigma(6, cfg.prior_sigma)))
     for k in range(n - 1):
         rel = gtsam.Pose3(np.linalg.inv(T[k]) @ T[k + 1])
-        sig = weak_edges[k] if weak_edges and k in weak_edges else odometry_sigmas(T[k], T[k + 1], cfg)
+        sig = odometry_edge_sigmas(T, k, cfg, weak_edges)
         graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), rel, gtsam.noiseModel.Diagonal.Sigmas(sig)))
     n_known = graph.size()
     for lc in loops:
-        cov = lc.covariance if lc.covariance is not None else np.diag(
-            [cfg.default_loop_rot_var_rad2] * 3 + [cfg.default_loop_trans_var_m2] * 3)
-        noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, np.float64))
-        if cfg.robust is RobustMode.HUBER:
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k), noise)
-        graph.add(gtsam.BetweenFactorPose3(X(lc.match_kf), X(lc.query_kf), gtsam.Pose3(lc.T_match_query), noise))
+        graph.add(gtsam.BetweenFactorPose3(X(lc.match_kf), X(lc.query_kf), gtsam.Pose3(lc.T_match_query),
+                                           constraint_noise(lc.covariance, cfg)))
     m = len(loops)
     weights = np.ones(m)
     est, w = robust_optimize(graph, values, n_known, cfg, "posegraph", gnc=m > 0)
@@ -173,24 +186,17 @@ def optimize_window(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequence
     for k in range(s, n):
         values.insert(X(k), gtsam.Pose3(init[k]))
 
-    def sigmas(k: int) -> np.ndarray:
-        return weak_edges[k] if weak_edges and k in weak_edges else odometry_sigmas(T[k], T[k + 1], cfg)
-
     rel = [np.linalg.inv(T[k]) @ T[k + 1] for k in range(s - 1, n - 1)]
     graph.add(gtsam.PriorFactorPose3(X(s), gtsam.Pose3(init[s - 1] @ rel[0]),
-                                     gtsam.noiseModel.Diagonal.Sigmas(sigmas(s - 1))))
+                                     gtsam.noiseModel.Diagonal.Sigmas(odometry_edge_sigmas(T, s - 1, cfg, weak_edges))))
     for k in range(s, n - 1):
-        graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), gtsam.Pose3(rel[k - s + 1]),
-                                           gtsam.noiseModel.Diagonal.Sigmas(sigmas(k))))
+        sig = odometry_edge_sigmas(T, k, cfg, weak_edges)
+        graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), gtsam.Pose3(rel[k - s + 1]), gtsam.noiseModel.Diagonal.Sigmas(sig)))
     n_known = graph.size()
     used = [i for i, lc in enumerate(loops) if max(lc.match_kf, lc.query_kf) >= s]
     for i in used:
         lc = loops[i]
-        cov = lc.covariance if lc.covariance is not None else np.diag(
-            [cfg.default_loop_rot_var_rad2] * 3 + [cfg.default_loop_trans_var_m2] * 3)
-        noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, np.float64))
-        if cfg.robust is RobustMode.HUBER:
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k), noise)
+        noise = constraint_noise(lc.covariance, cfg)
         a, b, T_ab = lc.match_kf, lc.query_kf, lc.T_match_query
         if a > b:  # the older keyframe first
             a, b, T_ab = b, a, np.linalg.inv(T_ab)
