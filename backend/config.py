@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 from vio.errors import ConfigError
 
+from .map_start import MapStartConfig
+
 
 def _require(ok: bool, key: str, rule: str, value: object) -> None:
     """Raise ConfigError naming the dotted ``key`` when ``ok`` is false."""
@@ -121,6 +123,7 @@ class MovingInitConfig:
         max_depth_m: farthest stereo point used [m].
         min_gravity_ratio, max_gravity_ratio: accepted |g estimate| / g.
         prior_inflation: factor on the first-state prior sigmas (a moving start is less certain).
+        map_start: with ``vio run --map``, the start in the map's frame (:mod:`vio.backend.map_start`).
     """
 
     keyframes: int = 6
@@ -132,6 +135,7 @@ class MovingInitConfig:
     min_gravity_ratio: float = 0.9
     max_gravity_ratio: float = 1.1
     prior_inflation: float = 10.0
+    map_start: MapStartConfig = field(default_factory=MapStartConfig)
 
     def __post_init__(self) -> None:
         _require(self.keyframes >= 2, "backend.moving_init.keyframes", "must be >= 2", self.keyframes)
@@ -226,6 +230,12 @@ class VisualConfig:
             Shorter spans keep the marginal factors sparser (process CPU of the iSAM2 updates, recorded
             frontends of synth-60 / semireal-v101-60: no limit 4.0 / 1.6 s, 1 s span 3.0 / 0.8 s, 0.5 s
             span 1.7 / 0.7 s) at an accuracy cost that depends on the sequence (see the README).
+        marginalise_ended_tracks: a landmark whose track a keyframe no longer has (the frontend lost it) takes
+            its first keyframe's time as window stamp: it leaves with that keyframe (at once if it has left)
+            instead of ``lag_s`` after its last observation, and so stays out of the dense prior a leaving
+            keyframe puts on the landmarks it saw (iSAM2 update CPU, recorded frontends of synth-60 /
+            semireal-v101-60: 3.6 / 1.4 s -> 0.8 / 0.7 s; odometry ATE within 0.5 %). Off: GTSAM then orders part
+            of the marginalisation by heap address, so runs agree to 1e-8 m, not bit for bit.
         outlier_reproj_px: post-optimisation reprojection error that removes a landmark [px].
         outlier_min_depth_m: a landmark closer than this in front of a camera that observes it is removed
             too (behind the camera, or implausibly near) [m].
@@ -242,6 +252,7 @@ class VisualConfig:
     min_keyframe_observations: int = 2
     max_landmarks_per_keyframe: int = 100
     max_landmark_span_s: float = 0.0
+    marginalise_ended_tracks: bool = False
     outlier_reproj_px: float = 5.0
     outlier_min_depth_m: float = 0.05
     removed_prior_sigma_m: float = 1.0

@@ -46,6 +46,7 @@ class InitialState:
         acc_std_m_s2: largest per-axis accelerometer std in the window [m/s^2].
         gyro_norm_rad_s: norm of the mean gyro in the window [rad/s].
         moving: True when found by the moving start (looser priors).
+        map_start: with poses in a prior map: ``used`` (True: W is the map's frame), checks and refusals.
     """
 
     t_ns: int
@@ -58,6 +59,7 @@ class InitialState:
     acc_std_m_s2: float
     gyro_norm_rad_s: float
     moving: bool = False
+    map_start: dict | None = None
 
 
 def gravity_aligned_rotation(acc_mean_B: np.ndarray) -> np.ndarray:

@@ -13,7 +13,11 @@ window has dropped).
 
 Landmarks are stamped with their last observation [s, relative to the first
 keyframe], at most ``max_landmark_span_s`` after their first one when that is set
-(then a long track is cut into several landmarks). After an update, a landmark whose new factors reproject worse than
+(then a long track is cut into several landmarks); with ``marginalise_ended_tracks`` a
+landmark whose track is missing from a keyframe is stamped with its first keyframe's time,
+so it is marginalised together with that keyframe (nothing observes it again) instead of
+joining the dense prior that keyframe leaves on the landmarks it saw. After an update, a
+landmark whose new factors reproject worse than
 ``outlier_reproj_px`` (or lie closer than ``outlier_min_depth_m`` in front of a
 camera) loses all its factors in the next update, a prior of
 ``removed_prior_sigma_m`` keeps its variable determined until it is
@@ -124,8 +128,11 @@ class LandmarkTable:
 
     def stereo_factor(self, k_key: int, l_key: int, m: np.ndarray) -> gtsam.GenericStereoFactor3D:
         """Stereo factor of (3,) measurement uL uR v on pose key ``k_key`` and point key ``l_key``."""
-        return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(float(m[0]), float(m[1]), float(m[2])),
-                                           self._pix_noise, k_key, l_key, self.K, self.body_P_cam)
+        return self._factor(k_key, l_key, np.asarray(m, np.float64).tolist())
+
+    def _factor(self, k_key: int, l_key: int, m: list[float]) -> gtsam.GenericStereoFactor3D:
+        return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(m[0], m[1], m[2]), self._pix_noise, k_key, l_key,
+                                           self.K, self.body_P_cam)
 
     # ------------------------------------------------------------------ per keyframe
     def start(self, k: int, t_rel: float, obs: FrameObservations) -> None:
@@ -154,53 +161,76 @@ class LandmarkTable:
         t_min = t_rel - self.lag_s + _LAG_TOLERANCE_S
         ok = self.stereo_valid(obs)
         meas = self.measurements(obs)
+        meas_list = meas.tolist()  # plain floats: the factor constructor takes them twice as fast
         added: list[AddedFactor] = []
         new_pending: dict[int, list[tuple[int, float, np.ndarray]]] = {}
         budget = vc.max_landmarks_per_keyframe
         rows_old: list[tuple[int, int]] = []
         rows_new: list[tuple[int, int]] = []
         rows = np.flatnonzero(ok)
+        bad, to_lm, lm_factors, lm_t = self._bad_tracks, self._track_to_lm, self._lm_factors, self._lm_t
         for row, tid in zip(rows.tolist(), obs.track_ids[rows].tolist()):
-            if tid in self._bad_tracks:
+            if tid in bad:
                 continue
-            n = self._track_to_lm.get(tid)
-            if n is not None and n in self._lm_factors and self._lm_t.get(n, -np.inf) >= t_min:
+            n = to_lm.get(tid)
+            if n is not None and n in lm_factors and lm_t.get(n, -np.inf) >= t_min:
                 rows_old.append((row, n))
             else:
                 rows_new.append((row, tid))
+        add, factor, xk = graph.add, self._factor, X(k)
+        capped = vc.max_landmark_span_s > 0
         for row, n in rows_old[:budget]:
-            m = meas[row]
-            graph.add(self.stereo_factor(X(k), L(n), m))
-            added.append((n, k, m))
-            self._lm_t[n] = stamps[L(n)] = self._stamp(n, t_rel)
+            add(factor(xk, _L_BASE | n, meas_list[row]))
+            added.append((n, k, meas[row]))
+            lm_t[n] = stamps[_L_BASE | n] = self._stamp(n, t_rel) if capped else t_rel
         budget -= min(budget, len(rows_old))
         first: dict[int, list[tuple[int, np.ndarray]]] = {}  # first keyframe -> [(landmark, uL uR v)] to triangulate
+        pending = self._pending
+        need = vc.min_keyframe_observations
         for row, tid in rows_new:
             m = meas[row]
-            hist = [h for h in self._pending.get(tid, []) if h[1] >= t_min]
+            hist = pending.get(tid)
+            hist = [] if hist is None else hist if hist[0][1] >= t_min else [h for h in hist if h[1] >= t_min]
             hist.append((k, t_rel, m))
-            if len(hist) < vc.min_keyframe_observations or budget <= 0:
+            if len(hist) < need or budget <= 0:
                 new_pending[tid] = hist
                 continue
             n = self._next_lm
             self._next_lm += 1
-            self._track_to_lm[tid] = n
+            to_lm[tid] = n
             self._lm_track[n] = tid
             self._lm_first[n] = hist[0][1]
             first.setdefault(hist[0][0], []).append((n, hist[0][2]))
+            ln = _L_BASE | n
             for j, _, mm in hist:
-                graph.add(self.stereo_factor(X(j), L(n), mm))
+                add(factor(X(j), ln, mm.tolist()))
                 added.append((n, j, mm))
-            self._lm_factors[n] = []
-            self._lm_t[n] = stamps[L(n)] = self._stamp(n, t_rel)
+            lm_factors[n] = []
+            lm_t[n] = stamps[ln] = self._stamp(n, t_rel) if capped else t_rel
             budget -= 1
         for j0, rows in first.items():  # one triangulation per first keyframe, from its current pose
             p_W = self.triangulate_W(np.array([m0 for _, m0 in rows]), T_W_B_pred if j0 == k else kf_pose(j0))
             for (n, _), p in zip(rows, p_W):
-                values.insert(L(n), p)
+                values.insert(_L_BASE | n, p)
                 self._lm_pos[n] = p
         self._pending = new_pending
+        if vc.marginalise_ended_tracks:
+            self._end_lost_tracks(obs, t_min, stamps)
         return added
+
+    def _end_lost_tracks(self, obs: FrameObservations, t_min: float, stamps: dict[int, float]) -> None:
+        """Stamp the window's landmarks whose track ``obs`` no longer has with their first keyframe's time, so
+        they leave the window with that keyframe instead of joining the prior it leaves on the landmarks it saw
+        (just behind the lag boundary ``t_min`` [s], i.e. in this update, when that keyframe has left already)."""
+        seen = set(obs.track_ids[np.isfinite(obs.uv_left).all(axis=1)].tolist())
+        t_gone = t_min - 2 * _LAG_TOLERANCE_S
+        lm_t, first = self._lm_t, self._lm_first
+        for n, t in lm_t.items():
+            if t >= t_min and self._lm_track.get(n) not in seen:
+                t_first = first.get(n, t_gone)
+                t_end = t_first if t_first >= t_min else t_gone
+                if t_end != t:  # stamped once: an ended landmark keeps its first keyframe's time
+                    lm_t[n] = stamps[L(n)] = t_end
 
     def _stamp(self, n: int, t_rel: float) -> float:
         """Window timestamp [s] of landmark ``n`` observed at ``t_rel``: the observation, at most
@@ -231,15 +261,17 @@ class LandmarkTable:
 
     def reject_outliers(self, est: gtsam.Values, added: list[AddedFactor], kf_pose: Callable[[int], np.ndarray]) -> None:
         """Landmarks whose new factors reproject badly (or lie behind the camera) lose all their factors."""
+        if not added:
+            return
         c = self.camera
-        ns = np.array([n for n, _, _ in added])
-        ks = np.array([j for _, j, _ in added])
-        meas = np.array([m for _, _, m in added])
-        P = np.array([self._lm_pos.get(n, _NO_POSITION) for n in ns.tolist()])
-        T_C_W = {j: np.linalg.inv(kf_pose(j) @ self._T_B_Rl) for j in set(ks.tolist())}
-        R = np.array([T_C_W[j][:3, :3] for j in ks.tolist()])
-        t = np.array([T_C_W[j][:3, 3] for j in ks.tolist()])
-        p_C = np.einsum("nij,nj->ni", R, P) + t
+        n_list, k_list, m_list = zip(*added)
+        ns = np.array(n_list)
+        meas = np.array(m_list)
+        pos = self._lm_pos
+        P = np.array([pos.get(n, _NO_POSITION) for n in n_list])
+        kf_ids, which = np.unique(np.array(k_list), return_inverse=True)
+        T_C_W = np.array([np.linalg.inv(kf_pose(j) @ self._T_B_Rl) for j in kf_ids.tolist()])[which]
+        p_C = np.einsum("nij,nj->ni", T_C_W[:, :3, :3], P) + T_C_W[:, :3, 3]
         z = p_C[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             pred = np.stack([c.fx * p_C[:, 0] / z + c.cx, c.fx * (p_C[:, 0] - c.baseline_m) / z + c.cx,

@@ -15,11 +15,19 @@ Over the newest keyframes (at least ``keyframes`` of them, spanning at least ``m
 4. The world frame is gravity-aligned (``gravity_aligned_rotation``, same yaw
    gauge as the static start) with the origin at the first keyframe; the state
    of the *last* buffered keyframe is returned. The accelerometer bias starts at 0.
+
+With a prior map (``vio run --map``) the pipeline hands over the map poses ``T_map_B`` of early
+keyframes (:meth:`MovingInitializer.add_map_pose`). Once two keyframes of the newest
+``map_start.keyframes`` (spanning ``map_start.min_span_s``) have one, their relative map pose must agree with
+the stereo-only one, the map's gravity (its z is up) with the free-gravity estimate of step 3;
+then the velocities are solved with that gravity and the state is returned in the map's frame
+(``InitialState.map_start["used"]``). A refusal leaves the buffer untouched: the start without the map.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -31,6 +39,7 @@ from vio.types import FrameObservations, ImuBatch, RectifiedStereoCamera
 from .config import MovingInitConfig
 from .imu import integrate_batch
 from .init import InitialState, gravity_aligned_rotation
+from .map_start import gravity_angle_deg, map_frame
 
 logger = logging.getLogger("vio.backend.init")
 
@@ -74,6 +83,8 @@ class MovingInitializer:
         self._batches: list[ImuBatch] = []
         self._kfs: list[FrameObservations] = []
         self.last_reason = "collecting keyframes for a moving start"
+        self.map_poses: dict[int, np.ndarray] = {}  # keyframe t_ns -> (4, 4) T_map_B from a prior map
+        self.map_rejections: list[str] = []  # why map starts were refused
 
     def add_imu(self, batch: ImuBatch) -> None:
         if len(batch):
@@ -86,9 +97,16 @@ class MovingInitializer:
             ok &= np.abs(obs.uv_left[:, 1] - obs.uv_right[:, 1]) <= self.cfg.max_row_diff_px
         return obs.track_ids[ok], np.flatnonzero(ok)
 
+    def add_map_pose(self, t_ns: int, T_map_B: np.ndarray) -> None:
+        """A buffered keyframe's (4, 4) body pose in a prior map's gravity-aligned frame (z up) [m]."""
+        self.map_poses[int(t_ns)] = np.asarray(T_map_B, np.float64)
+
     def add_keyframe(self, obs: FrameObservations) -> InitialState | None:
         """Buffer a keyframe; returns the initial state once the alignment succeeds."""
         self._kfs.append(obs)
+        state = self._map_start()
+        if state is not None:
+            return state
         # the newest keyframes that are both enough and long enough: a fixed count alone would
         # never span min_span_s when keyframes come quickly
         while (len(self._kfs) > self.cfg.keyframes
@@ -111,12 +129,78 @@ class MovingInitializer:
             state = None
         if state is None:
             logger.info("moving-start attempt rejected: %s", self.last_reason)
+        elif self.map_poses:  # started without the map although it had poses in it: say why
+            state = replace(state, map_start={"used": False, "rejections": self.map_rejections[-5:]})
         return state
 
+    # ------------------------------------------------------------------ start in a prior map
+    def _map_window(self) -> list[FrameObservations] | None:
+        """The newest buffered keyframes, at least ``map_start.keyframes`` spanning ``map_start.min_span_s``."""
+        kfs, ms = self._kfs, self.cfg.map_start
+        n = ms.keyframes
+        while n <= len(kfs) and (kfs[-1].t_ns - kfs[-n].t_ns) * 1e-9 < ms.min_span_s:
+            n += 1
+        return kfs[-n:] if n <= len(kfs) else None
+
+    def _map_start(self) -> InitialState | None:
+        """The initial state in the prior map's frame once two window keyframes are posed in it, else None.
+
+        Leaves the buffer as it is, so a refused map start falls back to the start without the map.
+        """
+        if not self.cfg.map_start.enabled or len(self.map_poses) < 2:
+            return None
+        kfs = self._map_window()
+        posed = [] if kfs is None else [i for i, o in enumerate(kfs) if int(o.t_ns) in self.map_poses]
+        if len(posed) < 2:
+            return None
+        reason = self.last_reason
+        try:
+            state, why = self._align_in_map(kfs, posed)
+        except (np.linalg.LinAlgError, RuntimeError, ValueError, IndexError) as err:
+            state, why = None, f"alignment failed ({str(err).strip().splitlines()[0][:100]})"
+        self.last_reason = reason
+        if state is None:
+            self.map_rejections.append(why)
+            logger.info("start in the prior map refused: %s", why)
+        return state
+
+    def _align_in_map(self, kfs: list[FrameObservations], posed: list[int]) -> tuple[InitialState | None, str]:
+        """Stereo poses of ``kfs``, checked against the map poses of ``posed`` (indices into ``kfs``); gravity
+        from the map (checked against the IMU's own estimate), then gyro bias and velocities."""
+        cfg = self.cfg
+        T = self._visual_poses(kfs)
+        if T is None:
+            return None, self.last_reason
+        T_map_B0, dm, ddeg = map_frame(T, {i: self.map_poses[int(kfs[i].t_ns)] for i in posed}, cfg.map_start)
+        if T_map_B0 is None:
+            return None, f"map poses disagree with the stereo motion by {dm:.3f} m / {ddeg:.2f} deg"
+        R_map_B0 = T_map_B0[:3, :3]
+        R = [t[:3, :3] for t in T]
+        p = [t[:3, 3] for t in T]
+        bg = self._gyro_bias(R, kfs)
+        pims = self._pims(bg, kfs)
+        _, g_free = solve_velocities(pims, R, p, None)
+        g_map = R_map_B0.T @ np.array([0.0, 0.0, -self.g])  # the map's z is up
+        ratio = float(np.linalg.norm(g_free)) / self.g
+        angle = gravity_angle_deg(g_free, g_map)
+        if not (cfg.min_gravity_ratio <= ratio <= cfg.max_gravity_ratio) or angle > cfg.map_start.max_gravity_deg:
+            return None, f"the IMU's gravity ({ratio:.2f} g) is {angle:.1f} deg from the map's"
+        v_B0, _ = solve_velocities(pims, R, p, g_map)
+        k = len(kfs) - 1
+        logger.info("moving start in the prior map over %d keyframes (%d posed in it): poses agree to %.3f m / "
+                    "%.2f deg, gravity to %.2f deg", len(kfs), len(posed), dm, ddeg, angle)
+        info = {"used": True, "keyframes": len(kfs), "map_poses": len(posed), "disagreement_m": dm,
+                "disagreement_deg": ddeg, "gravity_angle_deg": angle, "gravity_ratio": ratio,
+                "map_pose_t_ns": [int(kfs[i].t_ns) for i in posed], "rejections": self.map_rejections[-5:]}
+        return InitialState(
+            t_ns=int(kfs[k].t_ns), R_W_B=R_map_B0 @ R[k], p_W=R_map_B0 @ p[k] + T_map_B0[:3, 3],
+            v_W=R_map_B0 @ v_B0[k], bias_acc=np.zeros(3), bias_gyro=bg, window_start_ns=int(kfs[k].t_ns),
+            acc_std_m_s2=float("nan"), gyro_norm_rad_s=float("nan"), moving=True, map_start=info), ""
+
     # ------------------------------------------------------------------ steps
-    def _visual_poses(self) -> list[np.ndarray] | None:
-        """(4, 4) T_B0_Bi for every buffered keyframe, or None (reason set)."""
-        kfs = self._kfs
+    def _visual_poses(self, kfs: list[FrameObservations] | None = None) -> list[np.ndarray] | None:
+        """(4, 4) T_B0_Bi for every keyframe of ``kfs`` (default: the buffered ones), or None (reason set)."""
+        kfs = self._kfs if kfs is None else kfs
         T_C0_Ci = [np.eye(4)]
         for a, b in zip(kfs[:-1], kfs[1:]):
             ida, ra = self._valid(a)
@@ -168,10 +252,12 @@ class MovingInitializer:
         T_C_B = np.linalg.inv(self._T_B_C)
         return [self._T_B_C @ est.atPose3(X(i)).matrix() @ T_C_B for i in range(len(kfs))]
 
-    def _pims(self, bias_gyro: np.ndarray) -> list[gtsam.PreintegratedCombinedMeasurements]:
+    def _pims(self, bias_gyro: np.ndarray, kfs: list[FrameObservations] | None = None
+              ) -> list[gtsam.PreintegratedCombinedMeasurements]:
         bias = gtsam.imuBias.ConstantBias(np.zeros(3), np.asarray(bias_gyro, float))
         out = []
-        for a, b in zip(self._kfs[:-1], self._kfs[1:]):
+        kfs = self._kfs if kfs is None else kfs
+        for a, b in zip(kfs[:-1], kfs[1:]):
             pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
             for batch in self._batches:
                 lo, hi = max(int(batch.t_ns[0]), a.t_ns), min(int(batch.t_ns[-1]), b.t_ns)
@@ -182,62 +268,34 @@ class MovingInitializer:
             out.append(pim)
         return out
 
+    def _gyro_bias(self, R: list[np.ndarray], kfs: list[FrameObservations] | None = None) -> np.ndarray:
+        """(3,) gyro bias [rad/s] that best maps the IMU's rotations onto the visual ones ``R`` (R_B0_Bi)."""
+        dR_vis = [R[i].T @ R[i + 1] for i in range(len(R) - 1)]
+
+        def rot_res(bg: np.ndarray) -> np.ndarray:
+            pims = self._pims(bg, kfs)
+            return np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(dv.T @ pm.deltaRij().matrix()))
+                                   for dv, pm in zip(dR_vis, pims)])
+
+        return least_squares(rot_res, np.zeros(3), method="lm", x_scale=0.01).x
+
     def _align(self) -> InitialState | None:
         T = self._visual_poses()
         if T is None:
             return None
         R = [t[:3, :3] for t in T]
         p = [t[:3, 3] for t in T]
-        dR_vis = [R[i].T @ R[i + 1] for i in range(len(R) - 1)]
-
-        def rot_res(bg: np.ndarray) -> np.ndarray:
-            pims = self._pims(bg)
-            return np.concatenate([gtsam.Rot3.Logmap(gtsam.Rot3(dv.T @ pm.deltaRij().matrix()))
-                                   for dv, pm in zip(dR_vis, pims)])
-
-        bg = least_squares(rot_res, np.zeros(3), method="lm", x_scale=0.01).x
+        bg = self._gyro_bias(R)
         pims = self._pims(bg)
         n = len(T)
-
-        def solve(g_fixed: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-            nv = 3 * n + (0 if g_fixed is not None else 3)
-            rows, rhs = [], []
-            for i, pm in enumerate(pims):
-                dt = pm.deltaTij()
-                Ri = R[i]
-                # position: v_i dt + g dt^2/2 = p_j - p_i - R_i dP
-                A = np.zeros((3, nv))
-                A[:, 3 * i:3 * i + 3] = dt * np.eye(3)
-                b = p[i + 1] - p[i] - Ri @ pm.deltaPij()
-                if g_fixed is None:
-                    A[:, 3 * n:] = 0.5 * dt * dt * np.eye(3)
-                else:
-                    b = b - 0.5 * dt * dt * g_fixed
-                rows.append(A)
-                rhs.append(b)
-                # velocity: v_j - v_i - g dt = R_i dV
-                A = np.zeros((3, nv))
-                A[:, 3 * (i + 1):3 * (i + 1) + 3] = np.eye(3)
-                A[:, 3 * i:3 * i + 3] = -np.eye(3)
-                b = Ri @ pm.deltaVij()
-                if g_fixed is None:
-                    A[:, 3 * n:] = -dt * np.eye(3)
-                else:
-                    b = b + dt * g_fixed
-                rows.append(A)
-                rhs.append(b)
-            x, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
-            g = x[3 * n:] if g_fixed is None else g_fixed
-            return x[:3 * n].reshape(n, 3), g
-
-        _, g_B0 = solve(None)
+        _, g_B0 = solve_velocities(pims, R, p, None)
         ratio = float(np.linalg.norm(g_B0)) / self.g
         if not (self.cfg.min_gravity_ratio <= ratio <= self.cfg.max_gravity_ratio):
             self.last_reason = f"moving start: estimated |g| is {ratio:.2f} g (needs more motion or better tracks)"
             self._kfs.pop(0)
             return None
         g_B0 = g_B0 / np.linalg.norm(g_B0) * self.g
-        v_B0, g_B0 = solve(g_B0)
+        v_B0, g_B0 = solve_velocities(pims, R, p, g_B0)
         R_W_B0 = gravity_aligned_rotation(-g_B0)
         k = n - 1
         logger.info("moving-start initialisation over %d keyframes: |g| %.3f g, gyro bias %s rad/s",
@@ -247,6 +305,45 @@ class MovingInitializer:
             bias_acc=np.zeros(3), bias_gyro=bg, window_start_ns=int(self._kfs[k].t_ns),
             acc_std_m_s2=float("nan"), gyro_norm_rad_s=float("nan"), moving=True,
         )
+
+
+def solve_velocities(pims: list[gtsam.PreintegratedCombinedMeasurements], R: list[np.ndarray], p: list[np.ndarray],
+                     g_fixed: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """((n, 3) velocities in B0 [m/s], (3,) gravity in B0 [m/s^2]) by linear least squares.
+
+    ``R``, ``p``: the n keyframes' R_B0_Bi and p_B0_Bi; ``pims``: the n - 1 preintegrations between them;
+    ``g_fixed``: a known gravity in B0 (then returned as is), or None to estimate it too.
+    """
+    n = len(R)
+    nv = 3 * n + (0 if g_fixed is not None else 3)
+    rows, rhs = [], []
+    for i, pm in enumerate(pims):
+        dt = pm.deltaTij()
+        Ri = R[i]
+        # position: v_i dt + g dt^2/2 = p_j - p_i - R_i dP
+        A = np.zeros((3, nv))
+        A[:, 3 * i:3 * i + 3] = dt * np.eye(3)
+        b = p[i + 1] - p[i] - Ri @ pm.deltaPij()
+        if g_fixed is None:
+            A[:, 3 * n:] = 0.5 * dt * dt * np.eye(3)
+        else:
+            b = b - 0.5 * dt * dt * g_fixed
+        rows.append(A)
+        rhs.append(b)
+        # velocity: v_j - v_i - g dt = R_i dV
+        A = np.zeros((3, nv))
+        A[:, 3 * (i + 1):3 * (i + 1) + 3] = np.eye(3)
+        A[:, 3 * i:3 * i + 3] = -np.eye(3)
+        b = Ri @ pm.deltaVij()
+        if g_fixed is None:
+            A[:, 3 * n:] = -dt * np.eye(3)
+        else:
+            b = b + dt * g_fixed
+        rows.append(A)
+        rhs.append(b)
+    x, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    g = x[3 * n:] if g_fixed is None else g_fixed
+    return x[:3 * n].reshape(n, 3), g
 
 
 __all__ = ["MovingInitializer", "kabsch", "stereo_points"]

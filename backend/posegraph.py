@@ -48,7 +48,7 @@ class PoseGraphResult:
     Attributes:
         T_map_B: (N, 4, 4) corrected keyframe body poses [m].
         loop_inlier: (M,) bool, per loop (input order): kept by the robust optimiser.
-        loop_weight: (M,) float GNC weights (1 inlier, 0 outlier; 1 without GNC).
+        loop_weight: (M,) float GNC weights (1 inlier, 0 outlier), Huber kernel weights, 1 without either.
         ms: optimisation wall time [ms].
         first_free: the first keyframe the optimisation moved (0: the whole graph; :func:`optimize_window`).
     """
@@ -136,12 +136,19 @@ def optimize_pose_graph(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequ
         weights = w
     out = np.stack([est.atPose3(X(k)).matrix() for k in range(n)])
     if cfg.robust is RobustMode.HUBER and m > 0:
-        # report the loops the kernel down-weighted below half as outliers
-        for i, lc in enumerate(loops):
-            f = graph.at(n_known + i)
-            w = f.noiseModel().weight(f.unwhitenedError(est)) if hasattr(f.noiseModel(), "weight") else 1.0
-            weights[i] = float(np.min(w)) if np.ndim(w) else float(w)
+        weights = _kernel_weights(graph, est, n_known, m)
     return PoseGraphResult(out, weights > 0.5, weights, (time.perf_counter() - tic) * 1e3)
+
+
+def _kernel_weights(graph, est, n_known: int, m: int) -> np.ndarray:
+    """(m,) weights the robust kernel gives the factors ``n_known ..`` at ``est`` (the smallest over a
+    factor's rows; 1 without a kernel): loops it down-weighted below half are reported as outliers."""
+    weights = np.ones(m)
+    for i in range(m):
+        f = graph.at(n_known + i)
+        w = f.noiseModel().weight(f.unwhitenedError(est)) if hasattr(f.noiseModel(), "weight") else 1.0
+        weights[i] = float(np.min(w)) if np.ndim(w) else float(w)
+    return weights
 
 
 def optimize_window(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequence[LoopConstraint],
@@ -210,6 +217,8 @@ def optimize_window(T_odom_B: np.ndarray | Sequence[np.ndarray], loops: Sequence
         if np.any(w <= 0.5):
             return optimize_pose_graph(T, loops, cfg, initial=init, weak_edges=weak_edges)
         weights[used] = w
+    elif cfg.robust is RobustMode.HUBER and used:
+        weights[used] = _kernel_weights(graph, est, n_known, len(used))
     out = init.copy()
     out[s:] = np.stack([est.atPose3(X(k)).matrix() for k in range(s, n)])
     return PoseGraphResult(out, weights > 0.5, weights, (time.perf_counter() - tic) * 1e3, s)

@@ -44,6 +44,7 @@ from .imu import bias_from_arrays, make_preintegration_params
 from .init import InitialState, Initializer, StaticInitializer
 from .landmarks import LandmarkTable
 from .moving_init import MovingInitializer
+from .reset import rebuild_window
 from .streams import NOMINAL_NOISE, PreinitOdometry, StreamLog, stereo_only_state
 from .visual_link import fit_pose, link_factors
 from .window import Diverged, FixedLagWindow, offending_key, prior_graph
@@ -144,6 +145,15 @@ class Smoother:
         if self._init_state is None:
             self._init.add_imu(batch)
         self.frames.add_imu(batch)
+
+    def add_map_pose(self, t_ns: int, T_map_B: np.ndarray) -> None:
+        """A frame's (4, 4) body pose in a prior map [m], before initialisation (a moving start may use it)."""
+        if self._init_state is None and self._init.moving is not None:
+            self._init.moving.add_map_pose(t_ns, T_map_B)
+
+    def map_poses(self) -> dict[int, np.ndarray]:
+        """The frame poses given by :meth:`add_map_pose` (t_ns -> (4, 4) T_map_B)."""
+        return {} if self._init.moving is None else dict(self._init.moving.map_poses)
 
     def add_frame(self, obs: FrameObservations) -> FrameEstimate | None:
         """Process one frame's observations; returns the online body estimate (None while initialising)."""
@@ -413,23 +423,10 @@ class Smoother:
         return est
 
     def _reset(self, k: int, prev: KeyframeNav, nav_pred: gtsam.NavState, link: list, t_rel: float) -> gtsam.Values:
-        """Fresh smoother: priors on the last good keyframe state + the new IMU (or visual link) factors;
-        no landmarks."""
+        """Fresh smoother from the last good keyframe state and the new factors (:mod:`~vio.backend.reset`)."""
         self._new_smoother()
-        graph, values = prior_graph(k - 1, prev.nav, prev.bias, self.cfg.prior, self.cfg.prior.reset_inflation)
-        for f in link:
-            graph.add(f)
-        values.insert(X(k), nav_pred.pose())
-        values.insert(V(k), np.asarray(nav_pred.velocity()))
-        values.insert(B(k), prev.bias)
-        t_prev = self._t_rel(prev.t_ns)
-        stamps = {X(k - 1): t_prev, V(k - 1): t_prev, B(k - 1): t_prev, X(k): t_rel, V(k): t_rel, B(k): t_rel}
         self.landmark_table.clear_window()
-        try:
-            self._fls.update(graph, values, stamps, [])
-            return self._fls.estimate()
-        except (RuntimeError, IndexError, ValueError) as err:
-            raise EstimatorError(f"backend: rebuilding the smoother failed near {offending_key(err)}") from err
+        return rebuild_window(self._fls, k, prev, nav_pred, link, self._t_rel(prev.t_ns), t_rel, self.cfg.prior)
 
     def _store_estimates(self, est: gtsam.Values, k: int, landmarks: list[int]) -> None:
         """Take keyframe states ``k, k-1, ...`` still in the window and ``landmarks`` from ``est``; keyframes

@@ -184,6 +184,8 @@ class TimeOffsetEstimator:
             raw = ImuBatch(np.concatenate([raw.t_ns, b.t_ns[keep]]), np.concatenate([raw.gyro_rad_s, b.gyro_rad_s[keep]]),
                            np.concatenate([raw.acc_m_s2, b.acc_m_s2[keep]]))
         new = Smoother(backend.camera, backend.noise, backend.cfg, max_keyframe_gap_s=backend.max_keyframe_gap_s)
+        for t_map, T_map_B in backend.map_poses().items():  # a start in a prior map starts there again
+            new.add_map_pose(t_map, T_map_B)
         td = self.applied_ns
         for i, obs in enumerate(log):
             if i > 0:

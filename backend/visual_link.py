@@ -25,10 +25,7 @@ from .landmarks import LandmarkTable
 
 _FIT_POINT_SIGMA_M = 1e-4  # the fit holds the known points where they are (a pose-only problem)
 _FIT_POSE = gtsam.symbol("f", 0)
-
-
-def _point_key(i: int) -> int:
-    return gtsam.symbol("q", i)
+_POINT_BASE = gtsam.symbol("q", 0)  # point i is q<i>: a Symbol key is the character in the top byte, i below
 
 
 def fit_pose(table: LandmarkTable, obs: FrameObservations, kf_pose: Callable[[int], np.ndarray], T_guess: np.ndarray,
@@ -49,11 +46,12 @@ def fit_pose(table: LandmarkTable, obs: FrameObservations, kf_pose: Callable[[in
     values = gtsam.Values()
     values.insert(_FIT_POSE, gtsam.Pose3(T_guess))
     hold = gtsam.noiseModel.Isotropic.Sigma(3, _FIT_POINT_SIGMA_M)
-    for i, (p, m, st) in enumerate(zip(P_W, meas, stereo)):
-        graph.add(table.stereo_factor(_FIT_POSE, _point_key(i), m) if st
-                  else table.mono_factor(_FIT_POSE, _point_key(i), m[[0, 2]]))
-        graph.add(gtsam.PriorFactorPoint3(_point_key(i), p, hold))
-        values.insert(_point_key(i), p)
+    add, insert = graph.add, values.insert
+    for i, (p, m, st) in enumerate(zip(P_W, meas.tolist(), stereo.tolist())):
+        key = _POINT_BASE | i
+        add(table.stereo_factor(_FIT_POSE, key, m) if st else table.mono_factor(_FIT_POSE, key, (m[0], m[2])))
+        add(gtsam.PriorFactorPoint3(key, p, hold))
+        insert(key, p)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.fit_iterations)
     try:

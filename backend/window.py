@@ -4,7 +4,10 @@ Variables carry a timestamp [s]; those older than ``lag_s`` behind the newest
 are marginalised after each update. Landmarks are stamped with their *last*
 observation, so a long track keeps one landmark (and the map anchors the
 window); the price is that marginalising a keyframe couples the landmarks it
-saw densely, which is why the smoother caps stereo factors per keyframe.
+saw densely, which is why the smoother caps stereo factors per keyframe, and
+why a landmark whose track ended leaves together with its first keyframe (the
+landmark table stamps it with that keyframe's time) rather than joining that
+dense prior for a lag.
 
 Measured alternatives (synthetic 15 s, 200 tracks per keyframe): an own
 window on ``ISAM2`` (three-group constrained ordering, ``marginalizeLeaves``)

@@ -16,6 +16,9 @@ without loop closure), ``--repeat`` times; the fastest run is printed:
 * the odometry ATE (posyaw, cm) when the folder has ground truth.
 
 Times are process CPU time (``time.process_time``: a shared machine inflates wall time).
+The recorded frontend is fixed, so two backend settings are compared on identical input. The full pipeline is
+not such an A/B: the frontend's gyro prediction uses the backend's bias, and its tracks react chaotically to it
+(a 1e-6 rad/s change of that bias moved synth-60's odometry ATE from 1.36 to 1.89 or 2.45 cm).
 ``--set KEY=VALUE`` overrides a backend knob (dotted path below ``backend``) for experiments.
 """
 

@@ -87,8 +87,9 @@ def main() -> int:
     rows = {}
     for name, poses in variants.items():
         t0 = time.process_time()
-        res = build_dense_map(run_dir, dataset, replace(cfg, floor_z_m=0.0 if name == "gt_poses" else None),
-                              poses=poses)
+        # along the true poses the floor is the room's (semi-real rooms do not start at z = 0)
+        floor = float(info["room_lo"][2]) if name == "gt_poses" else None
+        res = build_dense_map(run_dir, dataset, replace(cfg, floor_z_m=floor), poses=poses)
         total = time.process_time() - t0
         write_dense_map(args.out / name, res, poses)
         T_true = interpolate(gt, res.t_ns).matrices() @ cam.T_B_Rl

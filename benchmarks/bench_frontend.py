@@ -2,6 +2,10 @@
 
     python benchmarks/bench_frontend.py [--repeat 3] [--threads 1] [--outlier pnp] [--detector fast]
     python benchmarks/bench_frontend.py --euroc ~/.cache/vio/synth-60s-seed0-gen2 --frames 400
+    python benchmarks/bench_frontend.py --euroc DIR --set klt_backward_window_px=15 --set klt_tracked_levels=2
+
+``--set KEY=VALUE`` overrides a FrontendConfig field for ``--euroc`` (the example: every temporal
+track on the full pyramid and a backward check with the forward window, the slower variant).
 
 Times are this thread's CPU time (``thread_time``: a shared machine inflates wall time), the
 fastest of ``--repeat`` runs.
@@ -30,8 +34,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 from scipy.spatial.transform import Rotation
 
+from vio.configtools import from_mapping
 from vio.datasets.euroc import open_euroc
 from vio.datasets.sensor_yaml import read_camera_yaml
 from vio.frontend import Detector, FrontendConfig, OutlierRejection, StereoTracker
@@ -123,6 +129,12 @@ def run(name: str, rig: StereoRig, frames: list, gyro: list, cfg: FrontendConfig
           f"p95 total {ms['total']['p95']:5.2f} | tracks {feats:5.1f} stereo/frame {stereo:5.1f} kf {best['keyframes']}")
 
 
+def frontend_config(pairs: list[str]) -> FrontendConfig:
+    """FrontendConfig with ``KEY=VALUE`` overrides, each value read as YAML (as a config file's would be)."""
+    return from_mapping(FrontendConfig, {k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in pairs)},
+                        "frontend")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=ROOT)
@@ -136,13 +148,16 @@ def main() -> None:
     ap.add_argument("--no-kf-stereo", action="store_true",
                     help="skip the stereo_on_keyframes_only variant (default: time both)")
     ap.add_argument("--euroc", type=Path, default=None, help="time this EuRoC folder instead (see above)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="FrontendConfig override for --euroc (repeatable), e.g. klt_backward_window_px=15")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
     if args.euroc is not None:
+        cfg = frontend_config(args.set)  # a wrong key fails before the frames are decoded
         rig, frames, gyro, decode_ms = euroc_frames(args.euroc, args.frames)
         print(f"cv2 {cv2.__version__}, threads {cv2.getNumThreads()}, decode {decode_ms:.2f} ms CPU per stereo pair")
         print("stage means in CPU ms per stereo frame (fastest of --repeat runs)")
-        run(args.euroc.name[:9], rig, frames, gyro, FrontendConfig(), args.repeat)
+        run(args.euroc.name[:9], rig, frames, gyro, cfg, args.repeat)
         return
     rig, frames, decode_ms = load(args.data)
     gyro = gyro_rotations(args.data, frames)

@@ -4,7 +4,7 @@
 
 The pair's three runs (A, B in A's map, B alone) and their evaluation are :func:`vio.mappair.run_pair`,
 which ``vio bench map-synth-pair`` / ``map-semireal-pair`` also run; this script adds the other room,
-``--update-map`` and the load benchmark. Pairs (rendered once and cached in ``vio.sequences.cache_dir()``):
+``--update-map``, the load benchmark and, with ``--b-starts``, B from later (moving) starts. Pairs (rendered once and cached in ``vio.sequences.cache_dir()``):
 
 * synthetic: two ``vio synth --scene-seed 2001`` flights through the same room (session A
   ``--seed 0``, session B ``--seed 1``: another path, other noise, starting elsewhere), in one
@@ -38,7 +38,7 @@ import numpy as np
 
 from vio.datasets.trajectory_io import read_tum
 from vio.bench import last_stderr_line, vio_run
-from vio.mappair import OTHER_SCENE, PAIR_LABEL, MapPair, run_pair, session
+from vio.mappair import OTHER_SCENE, PAIR_LABEL, MapPair, run_later_start, run_pair, session
 from vio.mapstore import ARRAYS, VioMap, load_map, save_map
 
 
@@ -83,6 +83,9 @@ def main() -> int:
     ap.add_argument("--config", type=Path, default=None, help="YAML overrides for every run")
     ap.add_argument("--load-minutes", type=float, default=10.0)
     ap.add_argument("--out", type=Path, default=Path("bench_map"))
+    ap.add_argument("--b-starts", type=float, nargs="*", default=[],
+                    help="also run B from these later starts [s] (other moving starts), --b-seconds long")
+    ap.add_argument("--b-seconds", type=float, default=30.0)
     args = ap.parse_args()
     pair = MapPair("map-semireal-pair" if args.semi_real else "map-synth-pair", args.semi_real, args.seconds)
     out = args.out / ("semireal" if args.semi_real else "synth")
@@ -114,6 +117,8 @@ def main() -> int:
     rows["merged_keyframes"] = merged.num_keyframes
     rows["merged_sessions"] = len(merged.sessions)
     rows["load"] = load_benchmark(a_map, args.load_minutes, out / "map_10min", int(read_tum(a_run / "trajectory.txt").t_ns[0]))
+    rows["later_starts"] = [run_later_start(pair, out, s, args.b_seconds, args.shared, args.config)
+                            for s in args.b_starts]
     rows["cpu_s_this_process"] = time.process_time() - cpu  # the runs are child processes: not included
     ok_ate = rows["ate_B_in_A_with_A_alignment_m"] <= min(0.015, rows["ate_A_m"] + rows["ate_B_alone_m"])
     rel = rows["B_relocalisation"] or {}  # 0.0 s is a success: test for None, not falsiness

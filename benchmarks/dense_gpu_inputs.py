@@ -41,12 +41,15 @@ def main() -> int:
     stereo = StereoDepth(cam, cfg.stereo)
     K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]])
     sel = np.arange(0, len(kfs), args.stride)
-    T_W_C = _matrices(kfs)[sel] @ cam.T_B_Rl
     idx = np.searchsorted(seq.frame_t_ns, kfs.t_ns[sel])
-    depths = []
-    for i in idx:
+    depths, kept = [], []
+    for n, i in enumerate(idx):
         f = seq.frame(int(i))
+        if f.right is None:  # a left-only keyframe has no stereo depth (as in build_dense_map)
+            continue
         depths.append(stereo.depth(*rect.rectify_pair(f.left, f.right)))
+        kept.append(sel[n])
+    T_W_C = _matrices(kfs)[np.array(kept)] @ cam.T_B_Rl
     depths = np.stack(depths)
     origin, shape = volume_bounds(T_W_C, cam, max(cfg.integrate_max_depth_m, cfg.free_max_depth_m), cfg.voxel_m)
     args.out_dir.mkdir(parents=True, exist_ok=True)
@@ -72,7 +75,7 @@ def main() -> int:
     band = np.flatnonzero(((w > 0) & (np.abs(t) < 1)).ravel())
     np.savez_compressed(args.out_dir / "cpu_reference.npz", vertices=v, band=band, tsdf=t.ravel()[band],
                         weight=w.ravel()[band], hits_sum=hits.sum(), ms_tsdf=np.array(ms), ms_rays=np.array(ms_rays))
-    print(f"{len(sel)} keyframes; Open3D TSDF {np.median(ms):.1f} ms, rays {np.median(ms_rays):.1f} ms CPU per keyframe "
+    print(f"{len(depths)} keyframes; Open3D TSDF {np.median(ms):.1f} ms, rays {np.median(ms_rays):.1f} ms CPU per keyframe "
           f"(median); {len(v)} vertices")
     return 0
 

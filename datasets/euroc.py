@@ -54,15 +54,15 @@ Policies for bad or surprising input (each one is a one-line error or a warning 
 from __future__ import annotations
 
 import os
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from vio.datasets.groundtruth import find_mav0, read_ground_truth_files
 from vio.datasets.imu_stream import IMU_MAX_REORDER_NS, imu_between, imu_gap_threshold_ns, sort_small_reorders
-from vio.datasets.sensor_yaml import read_body_T_BS, read_camera_yaml, read_imu_yaml
+from vio.datasets.sensor_yaml import read_camera_yaml, read_imu_yaml
 from vio.datasets.images import check_header_size, load_gray_image
 from vio.datasets.streamcheck import (
     FRAME_DROP_FACTOR,
@@ -87,13 +87,6 @@ from vio.types import ImuBatch, ImuNoise, StereoFrame, StereoRig, Trajectory
 from vio.warnings import warn
 
 __all__ = ["EurocSequence", "Gap", "IMU_MAX_REORDER_NS", "StreamStats", "open_euroc", "find_mav0", "load_gray_image"]
-
-
-_PLACEHOLDER = re.compile(r"PATH_TO_\w+|\$\{?[A-Za-z_]\w*\}?|%[A-Za-z_]\w*%|<[^<>]+>|\bYOUR_\w+|\bTODO\b")
-
-
-
-
 
 
 @dataclass(frozen=True)
@@ -237,14 +230,6 @@ class EurocSequence:
 # ----------------------------------------------------------------------------- images
 
 
-
-
-
-
-
-
-
-
 # ----------------------------------------------------------------------------- helpers
 
 
@@ -254,30 +239,6 @@ def _ro(a: np.ndarray) -> np.ndarray:
     return a
 
 
-
-
-
-
-def find_mav0(root: str | Path) -> Path:
-    """Resolve a user path (ROOT or ROOT/mav0) to the ``mav0`` folder, with clear errors."""
-    text = str(root)
-    path = Path(os.path.expanduser(text))
-    if not path.exists():
-        m = _PLACEHOLDER.search(text)
-        if m:
-            raise DatasetError(
-                text, f"path contains the unexpanded placeholder '{m.group(0)}'; replace it with the dataset folder"
-            )
-        raise DatasetError(path, "dataset folder not found")
-    if not path.is_dir():
-        raise DatasetError(path, "is a file, expected a EuRoC dataset folder (ROOT containing mav0/)")
-    if (path / "mav0").is_dir():
-        return path / "mav0"
-    if path.name == "mav0" or (path / "cam0").is_dir() or (path / "imu0").is_dir():
-        return path
-    raise DatasetError(path / "mav0", "folder not found: expected the EuRoC layout ROOT/mav0/{cam0,cam1,imu0}")
-
-
 def _require(path: Path, what: str) -> Path:
     if what == "folder":
         if not path.is_dir():
@@ -285,20 +246,6 @@ def _require(path: Path, what: str) -> Path:
     elif not path.is_file():
         raise DatasetError(path, "is a folder, expected a file" if path.is_dir() else "file not found")
     return path
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 
 @dataclass(frozen=True)
@@ -383,41 +330,6 @@ def _read_imu(folder: Path, noise: ImuNoise, warnings: list[str]) -> tuple[ImuBa
         warn(msg)
     check_imu_units(csv, t, gyro, acc, rows, warnings)
     return ImuBatch(t, gyro, acc), stats
-
-
-
-
-
-
-def _read_ground_truth(mav0: Path, gt_tum: Path | None, warnings: list[str]) -> tuple[Trajectory | None, Path | None]:
-    from vio.datasets import trajectory_io
-
-    if gt_tum is not None:
-        path = Path(gt_tum)
-        if not path.is_file():
-            raise DatasetError(path, "ground-truth TUM file not found")
-        return trajectory_io.read_tum(path, "B"), path
-    for name in ("state_groundtruth_estimate0", "vicon0", "mocap0"):
-        folder = mav0 / name
-        csv = folder / "data.csv"
-        if not csv.is_file():
-            continue
-        traj = trajectory_io.read_euroc_csv(csv)
-        yaml_path = folder / "sensor.yaml"
-        if yaml_path.is_file():
-            T_B_S = read_body_T_BS(yaml_path)
-        else:
-            T_B_S = np.eye(4)
-            msg = f"{yaml_path}: not found; assuming the ground truth is the body frame (T_BS = identity)"
-            warnings.append(msg)
-            warn(msg)
-        # The file holds T_W_S; the body pose is T_W_B = T_W_S @ T_S_B.
-        return traj.with_frame(np.linalg.inv(T_B_S), "B"), csv
-    if (mav0 / "leica0" / "data.csv").is_file():
-        msg = f"{mav0 / 'leica0'}: position-only ground truth is not used (no orientation); pass --gt TUM"
-        warnings.append(msg)
-        warn(msg)
-    return None, None
 
 
 # ----------------------------------------------------------------------------- entry point
@@ -534,7 +446,7 @@ def open_euroc(root: str | Path, *, gt_tum: str | Path | None = None) -> EurocSe
     else:
         imu, imu_stats = ImuBatch(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))), None
 
-    gt, gt_src = _read_ground_truth(mav0, Path(gt_tum) if gt_tum is not None else None, warnings)
+    gt, gt_src = read_ground_truth_files(mav0, Path(gt_tum) if gt_tum is not None else None, warnings)
     if gt is not None and gt_tum is None and not np.allclose(T_B_I, np.eye(4), atol=1e-12):
         gt = gt.with_frame(T_B_I, "B")  # T_W_I = T_W_B @ T_B_I
     if gt is not None and len(gt) > 0 and (gt.t_ns[-1] < paired[0] or gt.t_ns[0] > paired[-1]):

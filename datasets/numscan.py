@@ -107,27 +107,38 @@ def _scan_regular(data: bytes, counts: tuple[int, ...]) -> tuple[Scan, np.ndarra
     exp_tok = tok[ex]
     has_exp = np.zeros(n, bool)
     has_exp[exp_tok] = True
-    first = b[start]
-    signed = (first == 45) | (first == 43)
-    mant_end = ends.copy()
     exp_pos = ev[inner[ex]]
-    mant_end[exp_tok] = exp_pos
-    if (mant_end - start - has_dot - signed < 1).any():
-        return None  # no digit before the exponent: ".", "-", "e5"
-    after_e = b[exp_pos + 1]
-    exp_neg = after_e == 45
-    exp_signed = exp_neg | (after_e == 43)
+    exp_signed = (b[exp_pos + 1] == 45) | (b[exp_pos + 1] == 43)
     if (gap[ex] - exp_signed < 1).any():
         return None  # "1e", "1e-"
+    scan = _digits_scan(data, b, k, start, ends, exp_tok, exp_pos, frac, has_dot, has_exp)
+    return None if scan is None else (scan, np.arange(n // k))
+
+
+def _digits_scan(data: bytes, b: np.ndarray, k: int, start: np.ndarray, end: np.ndarray, exp_tok: np.ndarray,
+                 exp_pos: np.ndarray, frac: np.ndarray, has_dot: np.ndarray, has_exp: np.ndarray) -> Scan | None:
+    """The :class:`Scan` of tokens ``data[start:end]`` (rows of ``k``) once their marks are known: token
+    ``exp_tok[j]`` has its exponent marker at byte ``exp_pos[j]``. Both scanners end here; None for a number
+    without mantissa digits or with a sign anywhere but at its start or its exponent's."""
+    n = len(start)
+    first = b[start]
+    signed = (first == 45) | (first == 43)
+    mant_end = end.copy()
+    mant_end[exp_tok] = exp_pos
+    if (mant_end - start - has_dot - signed < 1).any():
+        return None  # no digit before the exponent: ".", "-", "e5", ".e5" would vanish from the integers
+    exp_neg = b[exp_pos + 1] == 45
+    exp_signed = exp_neg | (b[exp_pos + 1] == 43)
+    # signs become blanks too (uint64 parsing takes none): each must open a token or an exponent
     if np.count_nonzero(b == 45) + np.count_nonzero(b == 43) != np.count_nonzero(signed) + np.count_nonzero(exp_signed):
         return None  # a sign inside a number: "5-3", "--5", "5-"
     try:
         ints = np.fromstring(data.translate(_TO_INTEGERS, b"."), dtype=np.uint64, sep=" ")
     except ValueError:
         return None
-    if len(ints) != n + len(exp_tok):
+    if len(ints) != n + len(exp_tok):  # an exponent is the integer after its mantissa
         return None
-    return _scan_of(ints, n, k, frac, has_dot, has_exp, exp_neg, first == 45, start, ends, data), np.arange(n // k)
+    return _scan_of(ints, n, k, frac, has_dot, has_exp, exp_neg, first == 45, start, end, data)
 
 
 def _scan_of(ints, n, k, frac, has_dot, has_exp, exp_neg, neg, start, end, data) -> Scan:
@@ -210,25 +221,8 @@ def scan_block(data: bytes, counts: tuple[int, ...]) -> tuple[Scan, np.ndarray] 
     frac[tok_of_ev[dot_ev]] = ev[dot_ev + 1] - ev[dot_ev] - 1
     has_dot[tok_of_ev[dot_ev]] = True
     has_exp[tok_of_ev[exp_ev]] = True
-    # a mantissa needs a digit: "." or "e5" or ".e5" would vanish from the integers
-    first = b[start]
-    signed = (first == 45) | (first == 43)
-    mant_end = end.copy()
-    mant_end[tok_of_ev[exp_ev]] = ev[exp_ev]
-    if (mant_end - start - has_dot - signed < 1).any():
-        return None
-    exp_neg = b[ev[exp_ev] + 1] == 45
-    exp_signed = exp_neg | (b[ev[exp_ev] + 1] == 43)
-    # signs become blanks too (uint64 parsing takes none): each must open a token or an exponent
-    if np.count_nonzero(b == 45) + np.count_nonzero(b == 43) != np.count_nonzero(signed) + np.count_nonzero(exp_signed):
-        return None
-    try:
-        ints = np.fromstring(data.translate(_TO_INTEGERS, b"."), dtype=np.uint64, sep=" ")
-    except ValueError:
-        return None
-    if len(ints) != n + len(exp_ev):  # an exponent is the integer after its mantissa
-        return None
-    return _scan_of(ints, n, k, frac, has_dot, has_exp, exp_neg, first == 45, start, end, data), data_lines
+    scan = _digits_scan(data, b, k, start, end, tok_of_ev[exp_ev], ev[exp_ev], frac, has_dot, has_exp)
+    return None if scan is None else (scan, data_lines)
 
 
 def decimals_to_float(a: np.ndarray, e10: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

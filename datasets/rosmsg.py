@@ -19,8 +19,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from vio.errors import DatasetError, VioError
 
 __all__ = ["BAG_SUFFIXES", "BagWriter", "bag_kind", "build", "header", "is_bag", "kind_for_output", "ns_of",
@@ -78,6 +76,7 @@ def typestore(ros1: bool) -> Any:
 
 def _default(ts: Any, node: tuple[Any, Any]) -> Any:
     """Default value of one field definition node (rosbags ``Nodetype`` tuples)."""
+    import numpy as np  # here, not at the top: `vio --help` reaches this module and needs no numpy
     from rosbags.interfaces import Nodetype
 
     kind, detail = node

@@ -273,17 +273,63 @@ def fig_rpe(res: EvalResult) -> Figure:
                      "Relative pose error, translation", "Relative pose error, rotation")
 
 
+_BUILDERS = ("trajectory", "error_map", "ate", "xyz", "rpy", "segments", "rpe")
+_FORKED: tuple | None = None  # (res, loops, events) handed to a forked drawing process by memory, not pickling
+
+
+def _draw(names: Sequence[str], res: EvalResult, loops: Sequence[dict] | None,
+          events: Sequence[dict] | None) -> dict[str, bytes]:
+    build = {
+        "trajectory": lambda: fig_trajectory(res, loops),
+        "error_map": lambda: fig_error_map(res),
+        "ate": lambda: fig_ate(res, events),
+        "xyz": lambda: fig_xyz(res),
+        "rpy": lambda: fig_rpy(res),
+        "segments": lambda: fig_segments(res),
+        "rpe": lambda: fig_rpe(res),
+    }
+    return {name: to_png(build[name]()) for name in names}
+
+
+def _draw_forked(names: Sequence[str]) -> dict[str, bytes]:
+    assert _FORKED is not None
+    return _draw(names, *_FORKED)
+
+
+def _second_core() -> bool:
+    """A forked drawing process is safe and useful: Linux-like fork, two CPUs for us, no other threads
+    (a fork copies held locks of other threads and could deadlock the child), and not a daemonic pool
+    worker (those may not have children)."""
+    import multiprocessing
+    import os
+    import threading
+
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return (cpus >= 2 and threading.active_count() == 1 and not multiprocessing.current_process().daemon
+            and "fork" in multiprocessing.get_all_start_methods())
+
+
 def render_all(res: EvalResult, loops: Sequence[dict] | None = None,
                events: Sequence[dict] | None = None) -> dict[str, bytes]:
     """All plots as PNG bytes, keyed by name (see ``PLOT_TITLES``); ``events`` from the run's
-    health record (``vio.health.read_events``) are marked on the error-over-time plot."""
-    figs = {
-        "trajectory": fig_trajectory(res, loops),
-        "error_map": fig_error_map(res),
-        "ate": fig_ate(res, events),
-        "xyz": fig_xyz(res),
-        "rpy": fig_rpy(res),
-        **({"segments": fig_segments(res)} if res.segments else {}),
-        "rpe": fig_rpe(res),
-    }
-    return {name: to_png(fig) for name, fig in figs.items()}
+    health record (``vio.health.read_events``) are marked on the error-over-time plot.
+
+    Drawing (Agg text and tick layout) is most of a report's time, so with a second CPU half of the
+    figures are drawn in a forked process; the PNG bytes are the same either way."""
+    global _FORKED
+    names = [n for n in _BUILDERS if n != "segments" or res.segments]
+    if not _second_core():
+        return _draw(names, res, loops, events)
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    mine, theirs = names[0::2], names[1::2]
+    _FORKED = (res, loops, events)
+    try:
+        with ProcessPoolExecutor(1, mp_context=get_context("fork")) as pool:
+            job = pool.submit(_draw_forked, theirs)
+            out = _draw(mine, res, loops, events)
+            out |= job.result()
+    finally:
+        _FORKED = None
+    return {n: out[n] for n in names}

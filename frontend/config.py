@@ -55,13 +55,16 @@ class FrontendConfig:
             with the gyro + parallax-flow start; one lost accuracy on the synthetic benchmark.
         klt_backward_levels: pyramid levels of the backward (forward-backward check) pass when a gyro
             prediction seeds it (it then starts about as close to its answer as the forward pass did).
+        klt_backward_window_px: KLT window side of that backward pass (odd). The pass only checks the
+            forward answer (it fails 0.1-0.3 % of the tracks); a window of 11 costs 0.3 ms per frame less than
+            15 and flips 0.1-0.2 % of the check's decisions.
         klt_flow_prediction: start the temporal KLT at the gyro rotation prediction plus the track's last
             parallax flow (its image motion beyond the rotation), not at the rotation prediction alone.
         klt_tracked_levels: pyramid levels of the temporal KLT for tracks started at that full prediction
-            (gyro and a flow of their own: seen in two frames before). 0 (the base image alone) lands 99 %
-            of them within 0.01 px of the 3-level answer at two thirds of the temporal KLT's cost, but
-            the odometry drifted more on the synthetic benchmarks (ATE without loop closure +20 to +60 %),
-            so the default equals ``klt_levels``: every track on the full pyramid, as before.
+            (gyro and a flow of their own: seen in two frames before); new tracks use ``klt_levels``. 1
+            (two images) lands them within 0.006 px (99th percentile) of the 3-level answer and saves
+            0.3-0.4 ms per frame. 0 (the base image alone) saves 1.2 ms but the odometry drifted more on
+            the synthetic benchmarks (ATE without loop closure +20 to +60 %).
         klt_retry_fraction: with ``klt_tracked_levels`` below ``klt_levels``: when more than this fraction
             of those tracks fail (a sudden change of motion the prediction missed), the failed ones are
             tracked again on ``klt_levels``.
@@ -131,8 +134,9 @@ class FrontendConfig:
     klt_window_px: int = 15
     klt_levels: int = 2
     klt_backward_levels: int = 0
+    klt_backward_window_px: int = 11
     klt_flow_prediction: bool = True
-    klt_tracked_levels: int = 2
+    klt_tracked_levels: int = 1
     klt_retry_fraction: float = 0.2
     stereo_levels: int = 3
     stereo_tracked_levels: int = 1
@@ -173,7 +177,8 @@ class FrontendConfig:
         require(s, self, ("min_distance_px", "quality_level", "fb_max_error_px", "stereo_max_dv_px", "min_depth_m",
                           "stereo_lr_max_error_px", "stereo_prior_tolerance_px", "ransac_threshold_px",
                           "klt_epsilon", "kf_max_gap_s"), lambda v: v > 0, "> 0")
-        require(s, self, ("klt_window_px", "stereo_window_px"), lambda v: v % 2 == 1 and v >= 3, "odd and >= 3")
+        require(s, self, ("klt_window_px", "klt_backward_window_px", "stereo_window_px"),
+                lambda v: v % 2 == 1 and v >= 3, "odd and >= 3")
         require(s, self, ("klt_levels", "klt_backward_levels", "klt_tracked_levels", "stereo_levels",
                           "stereo_tracked_levels",
                           "gain_min_change",

@@ -40,6 +40,14 @@ class StereoDepthConfig:
         flip_max_diff_px: with ``vertical_symmetric``, pixels whose two disparities differ by more than
             this are dropped.
         border_px: pixels this close to the image border are dropped (block support leaves the image).
+        edge_max_range_px, edge_max_span_m: a pixel is dropped when the valid disparities of the
+            ``block_size_px`` square around it span more than ``edge_max_range_px`` (beyond the matching
+            noise, about 0.2 px) and the depths they stand for more than ``edge_max_span_m``. Such a block
+            straddles a depth discontinuity, whose nearer surface it takes (foreground fattening), or a
+            surface so slanted that the fronto-parallel block does not fit it; its error is bounded by
+            the span, so spans the map cannot resolve (under two 5 cm voxels) are kept. On rendered
+            rooms the dropped pixels (2-6 % of the valid ones) had mean depth errors of 8-23 cm
+            against 3-5 cm for the kept ones. ``edge_max_range_px`` 0 keeps every pixel.
     """
 
     min_depth_m: float = 0.5
@@ -55,6 +63,8 @@ class StereoDepthConfig:
     vertical_symmetric: bool = True
     flip_max_diff_px: float = 1.0
     border_px: int = 4
+    edge_max_range_px: float = 2.0
+    edge_max_span_m: float = 0.1
 
     def __post_init__(self) -> None:
         # Range checks when the dataclass is built, like every other config (ConfigError naming the key).
@@ -66,7 +76,7 @@ class StereoDepthConfig:
         if self.block_size_px < 1 or self.block_size_px % 2 == 0:
             raise ConfigError(f"dense.stereo.block_size_px: must be odd and >= 1, got {self.block_size_px}")
         for name in ("p1", "p2", "uniqueness_ratio", "lr_max_diff_px", "speckle_window_px", "speckle_range_px",
-                     "border_px", "flip_max_diff_px"):
+                     "border_px", "flip_max_diff_px", "edge_max_range_px", "edge_max_span_m"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"dense.stereo.{name}: must be >= 0, got {getattr(self, name)}")
         if self.p2 <= self.p1:
@@ -113,7 +123,24 @@ class StereoDepth:
             disp = np.where(both, 0.5 * (disp + flipped), -1.0).astype(np.float32)
         # a disparity larger than the column would match the replicated margin, not the image
         disp[disp > np.arange(disp.shape[1], dtype=np.float32)[None, :]] = -1.0
+        if self.cfg.edge_max_range_px > 0:
+            disp = self._drop_discontinuities(disp)
         return disp
+
+    def _drop_discontinuities(self, disp: np.ndarray) -> np.ndarray:
+        """``disp`` with -1 where the valid disparities of the block around a pixel span more than
+        ``edge_max_range_px`` and their depths more than ``edge_max_span_m`` (invalid pixels take part
+        in neither the maximum nor the minimum)."""
+        import cv2
+
+        ok = disp > 0
+        kernel = np.ones((self.cfg.block_size_px, self.cfg.block_size_px), np.uint8)
+        hi = cv2.dilate(np.where(ok, disp, np.float32(0.0)), kernel)
+        lo = cv2.erode(np.where(ok, disp, np.float32(np.inf)), kernel)
+        lo_ok = np.where(ok, lo, np.float32(1.0))  # lo is a valid disparity wherever ok
+        span_m = self._fb / lo_ok - self._fb / np.where(ok, hi, np.float32(1.0))
+        bad = ok & (hi - lo > self.cfg.edge_max_range_px) & (span_m > self.cfg.edge_max_span_m)
+        return np.where(bad, np.float32(-1.0), disp).astype(np.float32)
 
     def depth(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """(H, W) float32 depth z [m] in the rectified left camera; 0 where invalid or out of range."""

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vio.frontend.config import FrontendConfig
-from vio.frontend.outliers import apply_homography
+from vio.frontend.outliers import apply_homography, row_norm
 
 
 class KeyframeReason(enum.Enum):
@@ -77,11 +77,11 @@ class KeyframeSelector:
         if self._kf_ids is None:
             reason = KeyframeReason.FIRST
         else:
-            common, i_kf, i_cur = np.intersect1d(self._kf_ids, track_ids, assume_unique=True, return_indices=True)
-            fraction = len(common) / max(len(self._kf_ids), 1)
-            if len(common):
+            i_kf, i_cur = _common(self._kf_ids, np.asarray(track_ids, np.int64))
+            fraction = len(i_kf) / max(len(self._kf_ids), 1)
+            if len(i_kf):
                 pred = apply_homography(self.K @ self._R_cur_kf @ self._K_inv, self._kf_uv[i_kf])
-                parallax = float(np.median(np.linalg.norm(np.asarray(uv, np.float64)[i_cur] - pred, axis=1)))
+                parallax = _median(row_norm(np.asarray(uv, np.float64)[i_cur] - pred))
             gap_s = (t_ns - self._kf_t_ns) * 1e-9
             if few_tracks:
                 reason = KeyframeReason.FEW_TRACKS
@@ -104,3 +104,26 @@ class KeyframeSelector:
             self._R_cur_kf = np.eye(3)
             self._frames_since = 0
         return KeyframeDecision(reason, parallax, fraction)
+
+
+def _common(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (into ``a``, into ``b``) of the ids two (N,) / (M,) int64 arrays of unique ids share, in
+    increasing id order (``np.intersect1d(..., return_indices=True)``). The tracker's ids are increasing
+    (new tracks are appended with higher ids, filtering keeps the order), which allows a binary search
+    instead of sorting both."""
+    if len(a) and len(b) and (a[1:] > a[:-1]).all() and (b[1:] > b[:-1]).all():
+        pos = np.minimum(np.searchsorted(b, a), len(b) - 1)
+        hit = np.flatnonzero(b[pos] == a)
+        return hit, pos[hit]
+    _, i_a, i_b = np.intersect1d(a, b, assume_unique=True, return_indices=True)
+    return i_a, i_b
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a non-empty (N,) finite array, the same value, without its generic overhead."""
+    n = len(x)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2.0)

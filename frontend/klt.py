@@ -17,6 +17,10 @@ from vio.frontend.config import FrontendConfig
 
 
 Image = np.ndarray  # (H, W) uint8
+# OpenCV's third output (the patch error, or with this flag the minimum eigenvalue it computes anyway) is
+# never used; the flag spares the extra pass over every window at the base level. Positions and status are
+# the same either way (the eigenvalue threshold applies in both modes).
+_FLAGS = cv2.OPTFLOW_USE_INITIAL_FLOW | cv2.OPTFLOW_LK_GET_MIN_EIGENVALS
 
 
 def _lk(img_a: Image, img_b: Image, pts_a: np.ndarray, guess_b: np.ndarray, cfg: FrontendConfig,
@@ -27,20 +31,21 @@ def _lk(img_a: Image, img_b: Image, pts_a: np.ndarray, guess_b: np.ndarray, cfg:
     p_b, status, _ = cv2.calcOpticalFlowPyrLK(
         img_a, img_b, pts_a.reshape(-1, 1, 2), guess_b.reshape(-1, 1, 2).copy(), winSize=win,
         maxLevel=cfg.klt_levels if levels is None else levels, criteria=criteria,
-        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        flags=_FLAGS,
     )
     return p_b.reshape(-1, 2), status.reshape(-1).astype(bool)
 
 
-def match_brightness(image: np.ndarray, reference_mean_std: tuple[float, float], min_change: float = 0.0
-                     ) -> np.ndarray:
+def match_brightness(image: np.ndarray, reference_mean_std: tuple[float, float], min_change: float = 0.0,
+                     image_mean_std: tuple[float, float] | None = None) -> np.ndarray:
     """Affine grey-level map of a (H, W) uint8 image onto a reference (mean, std) [grey levels].
 
     KLT has no gain/bias term; the EuRoC cameras differ by ~15 grey levels between left and
     right and change exposure over time, which alone loses a third of the stereo matches.
     The image itself is returned when the map moves no grey level by ``min_change`` or more.
+    ``image_mean_std``: the image's own :func:`mean_std` when already known (else measured here).
     """
-    mean, std = mean_std(image)
+    mean, std = mean_std(image) if image_mean_std is None else image_mean_std
     gain = reference_mean_std[1] / max(std, 1e-6)
     bias = reference_mean_std[0] - gain * mean
     if max(abs(bias), abs(255.0 * (gain - 1.0) + bias)) < min_change:  # the largest move is at 0 or 255
@@ -71,7 +76,8 @@ def track_temporal(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_gues
         uv_prev: (N, 2) float32 positions in the previous image [px].
         uv_guess: (N, 2) float32 predicted positions in the current image [px]
             (e.g. from the gyro rotation; ``uv_prev`` when unknown).
-        cfg: frontend parameters (window, levels, ``fb_max_error_px``).
+        cfg: frontend parameters (windows, levels, ``fb_max_error_px``; the backward pass uses
+            ``klt_backward_window_px``).
         size_wh: (width, height) of the images [px].
         predicted: ``uv_guess`` is a motion prediction (gyro); the backward pass then starts at
             the mirrored prediction, which is as close to its answer as the forward start was,
@@ -90,7 +96,7 @@ def track_temporal(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_gues
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     uv_prev = np.ascontiguousarray(uv_prev, dtype=np.float32)
     uv_guess = np.asarray(uv_guess, np.float32)
-    # with klt_tracked_levels == klt_levels (the default) mature tracks get nothing a retry could change
+    # with klt_tracked_levels == klt_levels mature tracks get nothing a retry could change
     fine = (np.asarray(mature, bool) if mature is not None and predicted and cfg.klt_tracked_levels != cfg.klt_levels
             else np.zeros(n, bool))
     uv_cur, ok = _forward_backward(img_prev, img_cur, uv_prev, uv_guess, cfg, size_wh, predicted, fine)
@@ -117,9 +123,15 @@ def _forward_backward(img_prev: Image, img_cur: Image, uv_prev: np.ndarray, uv_g
     # the backward pass starts at the mirrored prediction, not at the answer, so a wrong
     # forward match cannot simply slide back onto uv_prev
     back_levels = min(cfg.klt_backward_levels, cfg.klt_levels) if predicted else cfg.klt_levels
-    uv_back, ok_back = _lk(img_cur, img_prev, uv_cur, uv_cur - (uv_guess - uv_prev), cfg, levels=back_levels)
-    fb = np.linalg.norm(uv_back - uv_prev, axis=1)
-    ok &= ok_back & (fb < cfg.fb_max_error_px) & inside(uv_cur, *size_wh)
+    # only the points that passed forward can pass at all (KLT tracks every point on its own, so the
+    # subset gives each the same answer as the full call)
+    ok &= inside(uv_cur, *size_wh)
+    idx = np.flatnonzero(ok)
+    if len(idx):
+        start = uv_cur[idx] - (uv_guess[idx] - uv_prev[idx])
+        uv_back, ok_back = _lk(img_cur, img_prev, uv_cur[idx], start, cfg, cfg.klt_backward_window_px, back_levels)
+        fb = np.linalg.norm(uv_back - uv_prev[idx], axis=1)
+        ok[idx] = ok_back & (fb < cfg.fb_max_error_px)
     return uv_cur, ok
 
 

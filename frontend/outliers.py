@@ -174,9 +174,18 @@ def check_with_pose(uv_prev: np.ndarray, uv_cur: np.ndarray, K: np.ndarray, R_cu
     b = _normalized(K, uv_cur)
     t = np.asarray(t_cur_prev, np.float64)
     tn = float(np.linalg.norm(t))
-    ok = np.linalg.norm(a[:, :2] - b[:, :2], axis=1) * f < threshold_px + f * tn / min_depth_m
+    ok = row_norm(a[:, :2] - b[:, :2]) * f < threshold_px + f * tn / min_depth_m
     if tn > 0.02:
-        lines = np.cross(t / tn, a)
-        dist = np.abs(np.sum(lines * b, axis=1)) / (np.linalg.norm(lines[:, :2], axis=1) + 1e-15) * f
+        e = t / tn
+        # np.cross(e, a), spelled out (the same products and differences, a fraction of the call's cost)
+        lines = np.stack([e[1] * a[:, 2] - e[2] * a[:, 1], e[2] * a[:, 0] - e[0] * a[:, 2],
+                          e[0] * a[:, 1] - e[1] * a[:, 0]], axis=1)
+        dist = np.abs(np.sum(lines * b, axis=1)) / (row_norm(lines[:, :2]) + 1e-15) * f
         ok &= dist < threshold_px
     return ok
+
+
+def row_norm(v: np.ndarray) -> np.ndarray:
+    """(N,) Euclidean lengths of the rows of an (N, 2) array: ``np.linalg.norm(v, axis=1)`` bit for bit,
+    without that call's overhead (it runs a few times per frame)."""
+    return np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1])

@@ -73,6 +73,7 @@ class StereoTracker:
         self._count_after_detect = 0
         # state of the previous frame
         self._img_prev: np.ndarray | None = None  # raw left image
+        self._stats_prev: tuple[float, float] | None = None  # its (mean, std) grey level
         self._brightness_prev: float | None = None  # mean grey level of the previous left image
         self._exposure_warned_ns: int | None = None
         self._left_rect: np.ndarray | None = None  # rectified left image of the current frame, when made
@@ -123,8 +124,9 @@ class StereoTracker:
         mono = not frame.has_right  # a left image without its right partner: tracked on the left only
         left = self._rectifier.check(frame.left)
         self._left_rect = None
-        stats_left = mean_std(left) if cfg.gain_compensation else None
-        self._check_exposure(frame.t_ns, stats_left[0] if stats_left is not None else mean_std(left)[0])
+        stats = mean_std(left)  # raw left (mean, std): the exposure check, and the brightness maps
+        stats_left = stats if cfg.gain_compensation else None
+        self._check_exposure(frame.t_ns, stats[0])
         R_cur_prev = self._camera_rotation(R_Bprev_Bcur)
         laps.lap("remap")
 
@@ -146,7 +148,7 @@ class StereoTracker:
         if not mono and (decision.is_keyframe or not cfg.stereo_on_keyframes_only):
             uv_right = self._match_stereo(frame, decision.is_keyframe, stats_left, laps)
         laps.lap("stereo")
-        self._img_prev = left
+        self._img_prev, self._stats_prev = left, stats
 
         tracks = self._tracks
         self._record(laps.finish(), len(tracks), int(np.isfinite(uv_right[:, 0]).sum()), n_new, n_rejected,
@@ -203,16 +205,19 @@ class StereoTracker:
         rotated = uv if R_cur_prev is None else apply_homography(self._K @ R_cur_prev @ self._K_inv, uv)
         guess = rotated + tracks.flow if self.cfg.klt_flow_prediction else rotated
         prev = (self._img_prev if stats_left is None
-                else match_brightness(self._img_prev, stats_left, self.cfg.gain_min_change))
+                else match_brightness(self._img_prev, stats_left, self.cfg.gain_min_change, self._stats_prev))
         raw_cur, ok = track_temporal(prev, left, tracks.uv_raw, self._rectifier.to_raw(guess, 0), self.cfg,
                                      self._size, predicted=R_cur_prev is not None,
                                      mature=tracks.age >= 1 if self.cfg.klt_flow_prediction else None)
-        moved = tracks.keep(ok)
-        moved.uv_raw, moved.uv = raw_cur[ok], self._rectifier.to_rect(raw_cur[ok], 0)
-        kept = inside(moved.uv, *self._size)
-        moved.age, moved.flow = moved.age + 1, moved.uv - rotated[ok]
-        self._tracks = moved.keep(kept)
-        return uv[ok][kept]
+        idx = np.flatnonzero(ok)
+        uv_rect = self._rectifier.to_rect(raw_cur[idx], 0)
+        kept = inside(uv_rect, *self._size)
+        idx, uv_rect = idx[kept], uv_rect[kept]
+        moved = tracks.keep(idx)
+        moved.uv_raw, moved.uv = raw_cur[idx], uv_rect
+        moved.age, moved.flow = moved.age + 1, uv_rect - rotated[idx]
+        self._tracks = moved
+        return uv[idx]
 
     def _reject_outliers(self, uv_prev: np.ndarray, R_cur_prev: np.ndarray | None) -> tuple[int, np.ndarray | None]:
         """Geometric RANSAC of the temporal tracks, then the end of tracks older than ``max_track_age``.

@@ -44,7 +44,8 @@ class Tracks:
         return len(self.ids)
 
     def keep(self, mask: np.ndarray) -> "Tracks":
-        """The tracks where the (N,) bool ``mask`` is true (every array filtered alike)."""
+        """The tracks where the (N,) bool ``mask`` is true, or at the (M,) int indices ``mask`` (every array
+        filtered alike)."""
         # spelled out: a generator over the columns cost more than the indexing (three calls a frame)
         return Tracks(self.ids[mask], self.uv[mask], self.uv_raw[mask], self.age[mask], self.disp[mask],
                       self.p_ref[mask], self.stereo_fail[mask], self.flow[mask])

@@ -164,3 +164,41 @@ def test_a_landmark_span_caps_its_window_stamp_and_a_long_track_starts_a_new_lan
     for s in stamps:  # no landmark is ever stamped older than the lag behind its keyframe (it would be gone)
         t = max(s.values(), default=None)
         assert t is None or min(s.values()) >= t - 1.0 - 1e-9
+
+
+def _lose_tracks(cfg: VisualConfig) -> tuple[list[dict[int, float]], list[int]]:
+    """Four tracks over keyframes 0.1 s apart (lag 1 s); track 2 ends at keyframe 4, track 3 at keyframe 12.
+    Returns each keyframe's landmark stamps and the landmarks in the window after it."""
+    table = LandmarkTable(CAM, cfg, lag_s=1.0)
+    p_W = _points_in_front(4, 3.0)
+    T = np.eye(4)
+    table.start(0, 0.0, _observe(0, np.arange(4), p_W, T))
+    out, in_window = [{}], [0]  # indexed by keyframe
+    for k in range(1, 30):
+        t = 0.1 * k
+        keep = (np.arange(4) != 2 if k >= 4 else np.ones(4, bool)) & (np.arange(4) != 3 if k >= 12 else True)
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {X(k): t}
+        obs = _observe(int(t * 1e9), np.arange(4)[keep], p_W[keep], T)
+        added = table.add_keyframe(k, obs, T, lambda j: T, graph, values, stamps)
+        table.register_factors(added, list(range(10 * k, 10 * k + len(added))), 0)
+        table.forget_marginalised(t)
+        out.append({key: s for key, s in stamps.items() if key != X(k)})
+        in_window.append(table.in_window(t))
+    return out, in_window
+
+
+def test_a_landmark_whose_track_ended_leaves_the_window_with_its_first_keyframe():
+    stamps, in_window = _lose_tracks(VisualConfig(marginalise_ended_tracks=True))
+    assert set(stamps[3]) == {L(0), L(1), L(2), L(3)}  # keyframe 3 saw all four landmarks (made at keyframe 1)
+    # keyframe 4 no longer sees track 2: its landmark takes its first keyframe's time (0.0 s), so it leaves
+    # with keyframe 0 (after 1.0 s) instead of 1.0 s after its last observation (0.3 s)
+    assert stamps[4][L(2)] == 0.0 and all(np.isclose(stamps[4][L(n)], 0.4) for n in (0, 1, 3))
+    assert in_window[10] == 4 and in_window[11] == 3
+    # track 3 ends at keyframe 12, after its first keyframe left: it is stamped just behind the lag and goes at once
+    assert stamps[12][L(3)] < 1.2 - 1.0 and in_window[12] == 2
+    assert all(L(2) not in s for s in stamps[5:]) and all(L(3) not in s for s in stamps[13:])
+
+    stamps_off, in_window_off = _lose_tracks(VisualConfig(marginalise_ended_tracks=False))
+    assert L(2) not in stamps_off[4]  # without the knob they keep their last stamp (0.3 s, 1.1 s) for the lag
+    assert in_window_off[12] == 4 and in_window_off[14] == 3  # landmark 2 leaves 0.3 + 1.0 s in
+    assert in_window_off[20] == 3 and in_window_off[22] == 2  # landmark 3 1.1 + 1.0 s in

@@ -288,3 +288,15 @@ def test_an_implausible_speed_counts_as_a_failure_and_repeated_ones_raise(noisy)
         noisy.feed(sm)
     assert sm.stats()["resets"] == 3
     assert sm.stats()["failed_keys"][0].startswith("v")
+
+
+def test_landmarks_of_ended_tracks_leave_the_window_at_once_without_costing_accuracy(noisy):
+    """Tracks end as landmarks leave the 120-track view: marginalised at once they no longer fill the window."""
+    runs = {}
+    for on in (True, False):
+        sm = Smoother(noisy.camera, EUROC_NOISE, BackendConfig(visual=VisualConfig(marginalise_ended_tracks=on)))
+        noisy.feed(sm)
+        dp, _ = _errors(sm, noisy)
+        runs[on] = (np.mean(sm.window_history()), np.sqrt(np.mean(dp ** 2)))
+    assert runs[True][0] < 0.95 * runs[False][0]  # fewer variables in the window after each keyframe
+    assert runs[True][1] < 1.05 * runs[False][1] and runs[True][1] < 0.01  # the same accuracy (RMS position)

@@ -91,6 +91,13 @@ def test_sgbm_depth_of_a_rendered_pair_matches_the_exact_depth(scene, pinhole, s
         bias[name] = float(np.median(est[sel] - truth[sel]))
     assert abs(bias["one_way"]) > 2 * abs(bias["symmetric"])
     assert abs(bias["symmetric"]) < 0.01
+    # the pixels dropped next to depth discontinuities are the badly matched ones (foreground fattening)
+    keep_all = StereoDepth(stereo_cam, StereoDepthConfig(min_depth_m=0.4, max_depth_m=5.0, edge_max_range_px=0))
+    z_all = keep_all.depth(left_img, right_img)
+    dropped = (z_all > 0) & (z == 0)
+    assert 0.002 < dropped.sum() / (z_all > 0).sum() < 0.1  # the filter took effect, on few pixels
+    err = np.abs(z_all - truth)
+    assert np.mean(err[dropped]) > 3 * np.mean(err[z > 0])
 
 
 @pytest.fixture(scope="module")
@@ -211,6 +218,46 @@ def test_occupancy_grid_matches_the_room_and_reads_back(fused, tmp_path: Path) -
     assert np.allclose(back.origin_xy_m, g2.origin_xy_m) and back.resolution_m == pytest.approx(VOXEL)
     raw = (tmp_path / "map.pgm").read_bytes()
     assert raw.startswith(b"P5") and raw.count(bytes([205])) > 0  # unknown cells exist
+
+
+def test_occupied_voxels_hold_the_surface_even_where_the_tsdf_overstates_the_distance() -> None:
+    """A horizontal surface seen at a grazing angle: the projective TSDF overstates the distance to it 4 times,
+    so no voxel centre has |sdf| <= voxel / 2; the voxel the zero crossing passes through is still occupied."""
+    from vio.dense.occupancy import OCCUPIED, FREE, UNKNOWN, classify
+
+    shape, trunc, z_top = (6, 6, 40), 4 * VOXEL, 0.9 + 0.01  # voxel layer k has its centre at z = k * VOXEL
+    z = np.arange(shape[2]) * VOXEL
+    tsdf = np.clip(4.0 * (z - z_top) / trunc, -1.0, 1.0).astype(np.float32) * np.ones(shape, np.float32)
+    weight = np.full(shape, 3.0, np.float32)
+    hits = np.zeros(shape, np.int32)
+    k_top = int(round(z_top / VOXEL))  # layer 18, centre 0.90 m, 1 cm below the surface
+    assert np.abs(tsdf[0, 0, k_top]) * trunc > 0.5 * VOXEL  # the old |sdf| test would find no surface voxel
+    lab = classify(tsdf, weight, hits, np.zeros(3, np.int64), VOXEL, trunc, 3.0, 2).labels
+    assert (lab[:, :, k_top] == OCCUPIED).all()
+    assert (lab[:, :, k_top + 1:] == FREE).all() and (lab[:, :, :k_top] == UNKNOWN).all()
+    # weights below occupied_min_weight: no surface, nothing in front counts as seen
+    lab_low = classify(tsdf, np.full(shape, 2.0, np.float32), hits, np.zeros(3, np.int64), VOXEL, trunc, 3.0, 2).labels
+    assert (lab_low == UNKNOWN).all()
+
+
+def test_the_body_path_clears_its_footprint() -> None:
+    from vio.dense.occupancy import FREE, OCCUPIED, classify, footprint_mask
+
+    origin, shape = np.array([-10, -10, 0]), (41, 21, 41)
+    path = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]])  # a 1 m straight flight at 1 m height
+    mask = footprint_mask(path, origin, shape, VOXEL, 0.3)
+    at = lambda x, y, zz: tuple(int(round(c / VOXEL)) - o for c, o in zip((x, y, zz), origin))  # noqa: E731
+    assert mask[at(0.5, 0.25, 1.0)] and mask[at(0.5, 0.0, 1.3)] and mask[at(1.2, 0.0, 1.0)]
+    assert not mask[at(0.5, 0.35, 1.0)] and not mask[at(1.35, 0.0, 1.0)] and not mask[at(0.5, 0.0, 0.65)]
+    tsdf = np.ones(shape, np.float32)
+    tsdf[:, :, int(round(1.0 / VOXEL)) - origin[2]:] = -1.0  # a (wrong) surface at the flight height
+    lab = classify(tsdf, np.full(shape, 3.0, np.float32), np.zeros(shape, np.int32), origin, VOXEL, 0.2, 3.0, 2,
+                   footprint=mask).labels
+    assert (lab[mask] == FREE).all() and (lab[~mask] == OCCUPIED).any()  # the surface stays outside the path
+    assert not footprint_mask(path, origin, shape, VOXEL, 0.0).any()
+    # a jump longer than max_step_m (a reset of the estimate) clears only its end points
+    jump = footprint_mask(path, origin, shape, VOXEL, 0.3, max_step_m=0.5)
+    assert jump[at(0.0, 0.0, 1.0)] and jump[at(1.0, 0.0, 1.0)] and not jump[at(0.5, 0.0, 1.0)]
 
 
 def test_the_true_floor_plan_and_distances_of_eval() -> None:

@@ -237,3 +237,32 @@ def test_sensor_yaml_files_rewritten_by_our_writers_open_identically(tiny_euroc:
         assert (a.fx, a.fy, a.cx, a.cy, a.distortion, a.rate_hz) == (b.fx, b.fy, b.cx, b.cy, b.distortion, b.rate_hz)
         np.testing.assert_array_equal(a.T_B_C, b.T_B_C)
     assert seq.imu_noise.gyro_random_walk == clean.imu_noise.gyro_random_walk
+
+
+@pytest.mark.parametrize("gt_T, imu_T", [(False, False), (True, False), (True, True), (None, False)])
+def test_the_ground_truth_alone_equals_the_whole_readers(gt_T: bool | None, imu_T: bool, tiny_euroc: Path,
+                                                         shared_data: Path) -> None:
+    """``read_ground_truth`` (what ``vio eval RUN_DIR`` uses) gives open_euroc's ground truth bit for bit."""
+    from vio.datasets.groundtruth import read_ground_truth
+    from vio.datasets.sensor_yaml import read_imu_yaml, write_imu_yaml
+    import dataclasses
+
+    mav = tiny_euroc / "mav0"
+    if gt_T is not None:
+        _gt_folder(tiny_euroc, shared_data, "state_groundtruth_estimate0", _some_T() if gt_T else np.eye(4), 17)
+    if imu_T:  # the IMU is not the EuRoC body: the ground truth must be re-expressed in the IMU frame
+        noise = read_imu_yaml(mav / "imu0" / "sensor.yaml")
+        write_imu_yaml(mav / "imu0" / "sensor.yaml", dataclasses.replace(noise, T_B_S=np.linalg.inv(_some_T())))
+    whole = open_euroc(tiny_euroc).ground_truth
+    alone = read_ground_truth(mav)
+    if gt_T is None:
+        assert whole is None and alone is None
+        return
+    assert alone is not None and alone.frame == whole.frame == "B"
+    np.testing.assert_array_equal(alone.t_ns, whole.t_ns)
+    np.testing.assert_array_equal(alone.p_W_X, whole.p_W_X)
+    np.testing.assert_array_equal(alone.R_W_X, whole.R_W_X)
+    if imu_T:  # the re-expression in the IMU frame took effect
+        T_gt = _some_T() if gt_T else np.eye(4)
+        body = read_euroc_csv(mav / "state_groundtruth_estimate0" / "data.csv").with_frame(np.linalg.inv(T_gt), "B")
+        assert np.abs(alone.p_W_X - body.p_W_X).max() > 0.05

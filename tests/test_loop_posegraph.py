@@ -137,3 +137,18 @@ def test_the_online_output_follows_the_latest_correction_of_the_pose_graph(v101_
     err_online = np.linalg.norm(online[-1][:3, 3] - truth[-1][:3, 3])
     err_odom = np.linalg.norm(odom[-1][:3, 3] - truth[-1][:3, 3])
     assert err_online < 0.5 * err_odom  # the corrected output is closer to the truth than the odometry
+
+
+def test_huber_reports_the_kernel_weights_in_the_windowed_graph_as_in_the_whole_one() -> None:
+    from vio.backend.posegraph import optimize_window
+
+    truth = _truth()
+    odom = _drifted(truth)
+    cfg = PoseGraphConfig(robust=RobustMode.HUBER)
+    good = [_loop(truth, k, k + N // 2) for k in range(N // 2 - 20, N // 2, 5)]  # all end in the last 20
+    wrong = _loop(truth, N - 30, N - 3, T=_pose(np.pi / 2, np.array([2.0, 0.0, 0.0])))
+    full = optimize_pose_graph(odom, good + [wrong], cfg)
+    assert full.loop_weight[-1] < 0.5 and not full.loop_inlier[-1]  # the kernel down-weighted the wrong loop
+    win = optimize_window(odom, good + [wrong], cfg, full.T_map_B, window=40)
+    assert win.loop_weight[-1] < 0.5 and not win.loop_inlier[-1]
+    assert win.loop_inlier[:-1].all() and (win.loop_weight[:-1] <= 1.0).all()

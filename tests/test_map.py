@@ -169,6 +169,32 @@ def test_the_second_session_relocalises_at_once_and_lands_in_the_map_frame(sessi
     assert far > 0.5 and near < 0.02 and online < 0.05, (far, near, online)  # online: in the map from its start
 
 
+def test_a_session_started_in_flight_starts_in_the_map_frame_and_a_refused_start_falls_back(
+        tmp_path: Path, sessions: dict[str, Path]) -> None:
+    """B from 3 s (after its standstill and ramp: a moving start): two early frames posed in A's map give
+    the estimator's first state in the map frame; refusing them gives the start without the map."""
+    al = alignment_of(_gt(sessions["A"]), read_tum(sessions["runA"] / "trajectory.txt"), SE3)
+    gt_b = _gt(sessions["B"])
+    run = run_dataset(sessions["B"], tmp_path / "moving", start_s=3.0, show_progress=False,
+                      map_options=MapOptions(sessions["runA"]))
+    m = json.loads((run / "stats.json").read_text())["map"]
+    rel, start = m["relocalisation"], m["start_in_map"]
+    assert start["used"] and start["map_poses"] >= 2 and sum(q["verified"] is not None for q in m["early_queries"]) >= 2
+    assert rel["how"] == "started in the map frame" and rel["keyframe"] == 0 and rel["after_start_s"] <= 1.0
+    online = evaluate(gt_b, read_tum(run / "trajectory_online.txt"), SE3, alignment=al).ate_stats()
+    assert online["max"] < 0.05 and read_tum(run / "trajectory_online.txt").t_ns[0] - m["early_queries"][0]["t_ns"] \
+        <= 1_000_000_000  # the online output exists, in the map frame, within 1 s of the first frame
+    strict = tmp_path / "strict.yaml"  # no disagreement tolerated: every start in the map is refused
+    strict.write_text(yaml.safe_dump({"backend": {"moving_init": {"map_start": {"max_disagreement_m": 1e-9}}}}))
+    run2 = run_dataset(sessions["B"], tmp_path / "refused", config_path=strict, start_s=3.0, show_progress=False,
+                       map_options=MapOptions(sessions["runA"]))
+    m2 = json.loads((run2 / "stats.json").read_text())["map"]
+    assert not m2["start_in_map"]["used"] and "disagree" in m2["start_in_map"]["rejections"][0]
+    assert m2["relocalised"] and m2["relocalisation"]["how"] == "map match"  # today's path: a keyframe's match
+    assert m2["relocalisation"]["after_start_s"] > rel["after_start_s"]
+    assert evaluate(gt_b, read_tum(run2 / "trajectory.txt"), SE3, alignment=al).ate_stats()["rmse"] < 0.02
+
+
 def test_update_map_merges_the_new_keyframes_with_edges_to_the_map(sessions: dict[str, Path]) -> None:
     a, merged = load_map(sessions["runA"]), load_map(sessions["runB"])
     n_b = json.loads((sessions["runB"] / "stats.json").read_text())["keyframes"]

@@ -17,13 +17,13 @@ from typing import Any
 
 def evaluate_run(run_dir: Path, dataset: Path, gt_override: Path | None) -> dict[str, Any]:
     """SE(3) and posyaw reports of ``run_dir/trajectory.txt`` (written to ``run_dir/eval_<align>``), by alignment."""
-    from vio.datasets.euroc import open_euroc
+    from vio.datasets.groundtruth import read_ground_truth
     from vio.datasets.trajectory_io import read_tum
     from vio.eval.config import Alignment, DeltaUnit, EvalConfig, RpeSpec
     from vio.eval.evaluate import evaluate
     from vio.eval.report import write_report
 
-    gt = read_tum(gt_override) if gt_override else open_euroc(dataset).ground_truth
+    gt = read_tum(gt_override) if gt_override else read_ground_truth(dataset)
     est = read_tum(run_dir / "trajectory.txt")
     out: dict[str, Any] = {}
     for align in (Alignment.SE3, Alignment.POSYAW):

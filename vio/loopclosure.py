@@ -16,7 +16,9 @@ stays deterministic; the correction just takes effect one keyframe later.
 With a saved map (``prior_map``, :mod:`vio.mapstore`), every keyframe is also matched against
 the map's keyframes (same recognition, verification and consistency checks, no recent-keyframe
 gap). Until the first match is accepted the run stays in its provisional odometry frame; the
-first match gives ``T_map_odom`` (relocalisation), and from then on every accepted match is an
+first match gives ``T_map_odom`` (relocalisation) unless the estimator already started in the map's
+frame (early frames posed in it, :mod:`vio.mapinit`, :meth:`LoopClosure.on_start`: relocalised at
+its first estimate), and from then on every accepted match is an
 anchor (a prior on the keyframe's pose in the map frame) of the pose graph
 (:mod:`vio.backend.mapgraph`), so the output is in the map's frame and its drift stays bounded
 where the map is re-observed. :meth:`LoopClosure.run_map` is what ``vio run`` saves to
@@ -44,6 +46,7 @@ from vio.backend.posegraph import (PoseGraphConfig, PoseGraphResult, correct_tra
 from vio.frontend.loop import KeyframeFeatures, LoopConfig, LoopDetector, LoopResult
 from vio.frontend.vocabulary import DEFAULT_PATH
 from vio.loopbounds import KeyframeCuller, LoopBoundsConfig
+from vio.mapinit import EarlyMapPoses, map_stats
 from vio.mapreuse import MapReuse
 from vio.stats import summarize
 from vio.types import FrameObservations, KeyframeState, LoopConstraint, RectifiedStereoCamera, Trajectory
@@ -113,7 +116,8 @@ class LoopClosure:
         self.reuse_edges: list[LoopConstraint] = []  # map-reuse matches to this run's keyframes
         self.reuse_anchors: list[MapAnchor] = []  # ... and to the prior map's keyframes
         self._reuse_optimised = 0
-        self.early_query: dict | None = None  # the prior map queried by the first frame (on_early_frame)
+        self.early = None if prior_map is None else EarlyMapPoses(self.detector, prior_map)  # on_early_frame
+        self.start_in_map: dict | None = None  # the backend's start with the early frames' map poses
         self._reuse_anchor_inlier: np.ndarray | None = None
 
     def on_keyframe(self, kf: int, t_ns: int, left: np.ndarray, obs: FrameObservations,
@@ -135,18 +139,21 @@ class LoopClosure:
 
     def wants_early_frame(self) -> bool:
         """A frame before the first keyframe is wanted (:meth:`on_early_frame`)."""
-        return (self.prior_map is not None and self.early_query is None and not self.kf_t_ns
-                and self.detector.cfg.consistency > 1)
+        return self.early is not None and not self.kf_t_ns and self.detector.cfg.consistency > 1
 
-    def on_early_frame(self, t_ns: int, left: np.ndarray, obs: FrameObservations) -> None:
-        """The first frame, before the estimator starts (rectified uint8 left image, observations with stereo),
-        queries the prior map: its verified match starts the consistency chain the first keyframe completes."""
-        if not self.wants_early_frame():
-            return
-        res = self.detector.query_map(-1, t_ns, left, obs)
-        self.early_query = {"t_ns": int(t_ns), "verified": None if res is None or res.verified is None else
-                            {"map_kf": res.verified[0], "inliers": res.verified[1]},
-                            "reason": None if res is None else res.reason}
+    def on_early_frame(self, t_ns: int, left: np.ndarray, obs: FrameObservations) -> np.ndarray | None:
+        """A frontend keyframe before the estimator starts (rectified uint8 left image, observations with stereo)
+        queries the prior map (:mod:`vio.mapinit`; the first one starts the consistency chain the first keyframe
+        completes); returns its (4, 4) pose T_map_B if verified, for the backend's start."""
+        return self.early.query(t_ns, left, obs) if self.wants_early_frame() else None
+
+    def on_start(self, t_ns: int, map_start: dict | None) -> None:
+        """The estimator's first keyframe (``t_ns``); ``map_start``: its start in the prior map (``used``: its
+        world frame is the map's, so the run is relocalised from its first estimate on)."""
+        self.start_in_map = map_start
+        if self.prior_map is not None and map_start and map_start.get("used") and self.relocalised is None:
+            self.relocalised = (0, int(t_ns))
+            self._in_map_frame = True
 
     def add_break(self, lost_from_t_ns: int, lost_to_t_ns: int, edge_sigmas: np.ndarray, lift_gap: bool) -> None:
         """A long tracking loss or a reset over [lost_from_t_ns, lost_to_t_ns] [ns] (:mod:`vio.recovery`).
@@ -417,28 +424,9 @@ class LoopClosure:
         }
 
     def _map_stats(self) -> dict | None:
-        if self.prior_map is None:
-            return None
-        t0 = self.start_t_ns
-        reloc = None
-        if self.relocalised is not None:
-            kf, t_applied = self.relocalised
-            t_kf, t_first = self.kf_t_ns.get(kf), self.kf_t_ns.get(min(self.kf_t_ns))
-            reloc = {"keyframe": kf, "t_ns": t_kf,
-                     "after_start_s": None if t0 is None or t_kf is None else (t_kf - t0) * 1e-9,
-                     "after_first_keyframe_s": None if t_kf is None else (t_kf - t_first) * 1e-9,
-                     "applied_after_start_s": None if t0 is None else (t_applied - t0) * 1e-9}
-        used = sorted({lc.match_kf for lc in self.map_matches})
-        inl = None if self._map_inlier is None else int(np.sum(self._map_inlier))
-        return {"path": self.map_path, "map_keyframes": self.prior_map.num_keyframes,
-                "relocalised": self.relocalised is not None, "relocalisation": reloc,
-                "first_frame_query": None if self.early_query is None else self.early_query | {
-                    "after_start_s": None if t0 is None else (self.early_query["t_ns"] - t0) * 1e-9},
-                "matches_accepted": len(self.map_matches), "matches_posegraph_inliers": inl,
-                "map_keyframes_used": len(used), "map_keyframes_used_ids": used,
-                "matches": [{"query_kf": lc.query_kf, "map_kf": lc.match_kf, "inliers": lc.num_inliers,
-                             "score": lc.score} for lc in self.map_matches],
-                "recognition": self.detector.stats()["map"], "update_map": self.update_map}
+        return None if self.prior_map is None else map_stats(
+            self.prior_map, self.map_path, self.start_t_ns, self.relocalised, self.kf_t_ns, self.map_matches,
+            self._map_inlier, self.early, self.start_in_map, self.detector.stats()["map"], self.update_map)
 
 
 def _cov(cov: np.ndarray | None) -> np.ndarray:

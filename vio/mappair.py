@@ -110,12 +110,38 @@ def run_pair(pair: MapPair, out: Path, shared: Path | None = None, config: Path 
         "ate_B_odometry_with_A_alignment_m": ate(b_ds, b_run, al, "trajectory_odom.txt"),
         "B_relocalised": m.get("relocalised"),
         "B_relocalisation": m.get("relocalisation"),
+        "B_start_in_map": m.get("start_in_map"),
         "B_map_matches": m.get("matches_accepted"),
         "B_map_keyframes_used": m.get("map_keyframes_used"),
         "B_map_keyframes": m.get("map_keyframes"),
         "B_reuse_map_anchors": reuse.get("map_anchors"),
         "B_loop_ms_cpu_per_kf": (st.get("loop") or {}).get("ms_total_cpu"),
     }
+
+
+def run_later_start(pair: MapPair, out: Path, start_s: float, seconds: float, shared: Path | None = None,
+                    config: Path | None = None) -> dict[str, Any]:
+    """B from ``start_s`` [s] for ``seconds`` (another moving start in the same room) in the map of ``out/A``
+    (made by :func:`run_pair`) and alone, into ``out/B_from_S{,_alone}``; one row (JSON-able)."""
+    from vio.datasets.euroc import open_euroc
+    from vio.datasets.trajectory_io import read_tum
+    from vio.eval.config import Alignment, EvalConfig
+    from vio.eval.evaluate import alignment_of
+
+    a_ds, b_ds = sessions(pair, shared)
+    a_run, span = out / "A", ("--start", f"{start_s:g}", "--seconds", f"{seconds:g}")
+    b_run, b_alone = out / f"B_from_{start_s:g}", out / f"B_from_{start_s:g}_alone"
+    for run_dir, extra in ((b_run, ("--map", str(a_run))), (b_alone, ())):
+        proc = vio_run(b_ds, run_dir, *span, *extra, config=config, label=PAIR_LABEL)
+        if proc.returncode != 0:
+            return {"start_s": start_s, "failed": last_stderr_line(proc)}
+    al = alignment_of(open_euroc(a_ds).ground_truth, read_tum(a_run / "trajectory.txt"),
+                      EvalConfig(align=Alignment.SE3, rpe=(), segments_m=()))
+    m = json.loads((b_run / "stats.json").read_text()).get("map") or {}
+    rel = m.get("relocalisation") or {}
+    return {"start_s": start_s, "seconds": seconds, "ate_B_in_A_with_A_alignment_m": ate(b_ds, b_run, al),
+            "ate_B_alone_m": ate(b_ds, b_alone), "relocalised_after_start_s": rel.get("after_start_s"),
+            "relocalised_how": rel.get("how"), "start_in_map": m.get("start_in_map")}
 
 
 def format_pairs(rows: list[dict[str, Any]]) -> str:

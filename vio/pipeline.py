@@ -119,11 +119,14 @@ class Pipeline:
             if estimate is not None and loop is not None and estimate.is_keyframe:
                 with clock("loop"):
                     left = obs.image_left if obs.image_left is not None else tracker.rectify_left(frame.left)
+                    if estimate.kf_index == 0:                 # started in a prior map's frame?
+                        loop.on_start(estimate.t_ns, smoother.initial_state.map_start)
                     loop.on_keyframe(estimate.kf_index, estimate.t_ns, left, obs, smoother.keyframes)
             elif estimate is None and loop is not None and obs.is_keyframe and loop.wants_early_frame():
                 with clock("loop"):                          # the first frame queries a prior map
                     left = obs.image_left if obs.image_left is not None else tracker.rectify_left(frame.left)
-                    loop.on_early_frame(obs.t_ns, left, obs)
+                    if (T_map_B := loop.on_early_frame(obs.t_ns, left, obs)) is not None:
+                        smoother.add_map_pose(obs.t_ns, T_map_B)  # the moving start may begin in the map
             if estimate is not None:
                 online.append(estimate.t_ns, estimate.T_W_B if loop is None else loop.to_map(estimate.T_W_B))
             health.add(frame.index, frame.t_ns, obs.status.value, len(obs), int(np.isfinite(obs.uv_right[:, 0]).sum()),

@@ -112,9 +112,9 @@ def _load(path: Path, role: str, times: Path | None, drop_duplicates: bool):
                 return read_trajectory(path / "trajectory.txt", duplicates=policy)
             return _load(_dataset_of_run(path, _run_stats(path)), role, times, drop_duplicates)
         if role == "gt":
-            from vio.datasets.euroc import open_euroc
+            from vio.datasets.groundtruth import read_ground_truth
 
-            gt = open_euroc(path).ground_truth
+            gt = read_ground_truth(path)
             if gt is None or len(gt) == 0:
                 raise DatasetError(path, "this EuRoC folder has no ground truth "
                                          "(mav0/state_groundtruth_estimate0/data.csv); pass --gt FILE")

@@ -43,8 +43,12 @@ class DenseConfig:
         mesh_min_weight: voxels whose summed observation weight is smaller are not meshed (with the
             defaults: two near observations, or one near and one far, or three far).
         device: cpu (Open3D), cuda (CuPy) or numpy (the CuPy code on the CPU).
-        occupied_min_weight: a voxel is occupied when observed at least this often and the surface
-            passes within half a voxel diagonal of its centre.
+        occupied_min_weight: a voxel is occupied when the fused surface passes through it between two
+            voxels whose summed weight is at least this (``mesh_min_weight`` by default: the occupied
+            voxels are those the mesh passes through).
+        footprint_radius_m: voxels within this distance of the body's path (the run's trajectory) are
+            free: the vehicle flew through them (a ROS costmap clears the robot footprint the same way;
+            0.3 m is the size of a small multirotor). 0 turns it off.
         free_min_hits: a voxel is free when not occupied and at least this many free-space rays
             (or in-front TSDF observations) crossed it.
         ray_stride_px: free-space rays are cast through every n-th pixel of each depth image.
@@ -57,14 +61,15 @@ class DenseConfig:
     stereo: StereoDepthConfig = field(default_factory=StereoDepthConfig)
     voxel_m: float = 0.05
     trunc_voxels: float = 4.0
-    integrate_max_depth_m: float = 4.0
+    integrate_max_depth_m: float = 4.25
     near_depth_m: float = 3.0
     near_weight: int = 2
     free_max_depth_m: float = 5.0
     keyframe_stride: int = 1
     mesh_min_weight: float = 3.0
     device: Device = Device.CPU
-    occupied_min_weight: float = 2.0
+    occupied_min_weight: float = 3.0
+    footprint_radius_m: float = 0.3
     free_min_hits: int = 2
     ray_stride_px: int = 8
     floor_z_m: float | None = None
@@ -90,6 +95,8 @@ class DenseConfig:
         if not 0 < self.free_max_depth_m <= self.stereo.max_depth_m:
             raise ConfigError(f"dense.free_max_depth_m: must be in (0, stereo.max_depth_m="
                               f"{self.stereo.max_depth_m}], got {self.free_max_depth_m}")
+        if not self.footprint_radius_m >= 0:
+            raise ConfigError(f"dense.footprint_radius_m: must be >= 0, got {self.footprint_radius_m}")
         if not self.near_depth_m > 0:
             raise ConfigError(f"dense.near_depth_m: must be > 0, got {self.near_depth_m}")
         for name in ("keyframe_stride", "ray_stride_px", "free_min_hits", "near_weight"):

@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from vio.dense.config import DenseConfig, Device
-from vio.dense.occupancy import (OccupancyGrid2D, OccupancyGrid3D, classify, estimate_floor_z, project_band)
+from vio.dense.occupancy import (OccupancyGrid2D, OccupancyGrid3D, classify, estimate_floor_z, footprint_mask,
+                                  project_band)
 from vio.errors import DatasetError, VioError
 from vio.types import RectifiedStereoCamera, Trajectory
 
@@ -75,6 +76,19 @@ def _read_run(run_dir: Path) -> tuple[Trajectory, Path | None]:
         except json.JSONDecodeError as err:
             raise DatasetError(stats_path, f"not valid JSON ({err.msg})", row=err.lineno) from None
     return kfs, (Path(dataset) if dataset else None)
+
+
+def _body_path(run_dir: Path, poses: Trajectory | None, keyframes: Trajectory, t0_ns: int, t1_ns: int) -> np.ndarray:
+    """(N, 3) body positions [m] in W between the first and last fused keyframe, in time order: the given
+    poses, else the run's trajectory.txt (every frame), else the keyframes."""
+    from vio.datasets.trajectory_io import read_tum
+
+    path = poses
+    if path is None:
+        traj_path = run_dir / "trajectory.txt"
+        path = read_tum(traj_path) if traj_path.is_file() else keyframes
+    sel = (path.t_ns >= t0_ns) & (path.t_ns <= t1_ns)
+    return path.p_W_X[sel]
 
 
 def _matrices(traj: Trajectory) -> np.ndarray:
@@ -232,7 +246,10 @@ def build_dense_map(run_dir: str | Path, dataset: str | Path | None = None, cfg:
         if progress is not None:
             progress(n + 1, len(idx))
     tsdf, weight, hits = backend.dense()
-    grid3d = classify(tsdf, weight, hits, origin, cfg.voxel_m, cfg.trunc_m, cfg.occupied_min_weight, cfg.free_min_hits)
+    path = _body_path(run_dir, poses, kfs, int(t_ns[0]), int(t_ns[-1]))
+    foot = footprint_mask(path, origin, shape, cfg.voxel_m, cfg.footprint_radius_m)
+    grid3d = classify(tsdf, weight, hits, origin, cfg.voxel_m, cfg.trunc_m, cfg.occupied_min_weight, cfg.free_min_hits,
+                      footprint=foot)
     floor = cfg.floor_z_m if cfg.floor_z_m is not None else estimate_floor_z(grid3d)
     grid2d = project_band(grid3d, floor, cfg.band_min_m, cfg.band_max_m)
     c0 = time.process_time()
@@ -266,6 +283,7 @@ def build_dense_map(run_dir: str | Path, dataset: str | Path | None = None, cfg:
         "floor_estimated": cfg.floor_z_m is None,
         "occupied_voxels": int((grid3d.labels == 1).sum()),
         "free_voxels": int((grid3d.labels == 0).sum()),
+        "footprint_voxels": int(foot.sum()),
         "dataset": str(Path(ds).resolve()),
         "thresholds": [cfg.occupied_thresh, cfg.free_thresh],
     }

@@ -2,10 +2,14 @@
 
 Labels everywhere: ``-1`` unknown, ``0`` free, ``1`` occupied (int8).
 
-* 3-D: a voxel is occupied when observed at least ``occupied_min_weight`` times and the fused
-  surface passes within half a voxel of its centre (``|tsdf| * trunc <= voxel / 2``); free when
-  not occupied and either crossed by at least ``free_min_hits`` free-space rays or observed in
-  front of the surface by the TSDF; unknown otherwise (never seen, or behind surfaces).
+* 3-D: a voxel is occupied when the fused surface (the TSDF's zero crossing between it and an
+  axis neighbour, both observed at least ``occupied_min_weight`` times) lies in its half of the
+  pair, i.e. inside the voxel: the voxels the mesh passes through. The crossing is interpolated
+  between the two TSDF values, so it does not depend on the TSDF's scale, which is the distance
+  along the camera ray and overstates the distance to a surface seen at a grazing angle (box tops,
+  far walls). Free when not occupied and either crossed by at least ``free_min_hits`` free-space
+  rays or observed in front of the surface (tsdf > 0); voxels the vehicle's body passed through
+  (``footprint``) are free whatever the depth says; unknown otherwise (never seen, or behind surfaces).
 * 2-D: the cells of the voxel columns between ``floor + band_min_m`` and ``floor + band_max_m``:
   occupied when any voxel of the band is, else free when any is free, else unknown.
 * ``map.pgm`` + ``map.yaml`` in the ROS map_server format (trinary: 0 occupied, 254 free,
@@ -19,6 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt
+from scipy.spatial import cKDTree
 
 from vio.errors import DatasetError
 
@@ -69,16 +75,64 @@ class OccupancyGrid2D:
 
 
 def classify(tsdf: np.ndarray, weight: np.ndarray, hits: np.ndarray, origin_index: np.ndarray, voxel_m: float,
-             trunc_m: float, occupied_min_weight: float, free_min_hits: int) -> OccupancyGrid3D:
-    """3-D labels of a dense volume: tsdf, weight (nx, ny, nz) float32, hits (nx, ny, nz) int32 ray counts."""
+             trunc_m: float, occupied_min_weight: float, free_min_hits: int,
+             footprint: np.ndarray | None = None) -> OccupancyGrid3D:
+    """3-D labels of a dense volume: tsdf (normalised by ``trunc_m``), weight (nx, ny, nz) float32, hits
+    (nx, ny, nz) int32 ray counts; ``footprint`` (nx, ny, nz) bool: voxels known free (the body's path)."""
     observed = weight >= occupied_min_weight
-    sdf = tsdf * trunc_m
-    occupied = observed & (np.abs(sdf) <= 0.5 * voxel_m)
-    free = ~occupied & ((hits >= free_min_hits) | (observed & (sdf > 0.5 * voxel_m)))
+    occupied = np.zeros(tsdf.shape, bool)
+    for axis in range(3):
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+        lo_t, hi_t = tuple(lo), tuple(hi)
+        ta, tb = tsdf[lo_t], tsdf[hi_t]
+        cross = observed[lo_t] & observed[hi_t] & ((ta > 0) != (tb > 0))
+        # the zero crossing lies at the fraction ta / (ta - tb) of the way from voxel a to voxel b
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = ta / (ta - tb)
+        occupied[lo_t] |= cross & (f <= 0.5)
+        occupied[hi_t] |= cross & (f >= 0.5)
+    free = ~occupied & ((hits >= free_min_hits) | (observed & (tsdf > 0)))
+    if footprint is not None:
+        free |= footprint
+        occupied &= ~footprint
     labels = np.full(tsdf.shape, UNKNOWN, np.int8)
     labels[free] = FREE
     labels[occupied] = OCCUPIED
     return OccupancyGrid3D(labels, np.asarray(origin_index, np.int64), float(voxel_m))
+
+
+def footprint_mask(path_W: np.ndarray, origin_index: np.ndarray, shape: tuple[int, int, int], voxel_m: float,
+                   radius_m: float, max_step_m: float = 1.0) -> np.ndarray:
+    """(nx, ny, nz) bool: voxels whose centre lies within ``radius_m`` of the polyline ``path_W`` ((N, 3) body
+    positions in W [m], in time order), sampled every half voxel; the vehicle flew through them, so they
+    are empty (the robot-footprint clearing of a ROS costmap). Steps longer than ``max_step_m`` (a jump
+    of the estimate, e.g. after a reset) are not filled in: only their end points count."""
+    mask = np.zeros(shape, bool)
+    path_W = np.asarray(path_W, np.float64).reshape(-1, 3)
+    if radius_m <= 0 or len(path_W) == 0:
+        return mask
+    pts = [path_W[:1]]
+    for a, b in zip(path_W[:-1], path_W[1:]):
+        step = float(np.linalg.norm(b - a))
+        n = max(int(np.ceil(step / (0.5 * voxel_m))), 1) if step <= max_step_m else 1
+        pts.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
+    samples = np.concatenate(pts)
+    # candidates: voxels near a sample's voxel (a distance transform over the path's bounding box),
+    # then the exact distance from each candidate centre to the nearest sample
+    lo = np.floor((samples.min(0) - radius_m) / voxel_m).astype(np.int64) - 1
+    hi = np.ceil((samples.max(0) + radius_m) / voxel_m).astype(np.int64) + 1
+    seeds = np.ones(tuple(hi - lo + 1), bool)
+    k = np.round(samples / voxel_m).astype(np.int64) - lo
+    seeds[k[:, 0], k[:, 1], k[:, 2]] = False
+    near = distance_transform_edt(seeds) * voxel_m <= radius_m + 0.5 * np.sqrt(3.0) * voxel_m
+    idx = np.argwhere(near) + lo
+    d, _ = cKDTree(samples).query(idx * voxel_m, distance_upper_bound=radius_m + 1e-9)
+    idx = idx[np.isfinite(d)] - np.asarray(origin_index, np.int64)
+    idx = idx[np.all((idx >= 0) & (idx < np.asarray(shape, np.int64)), axis=1)]
+    mask[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return mask
 
 
 def estimate_floor_z(grid: OccupancyGrid3D) -> float:
