@@ -297,16 +297,18 @@ def _draw_forked(names: Sequence[str]) -> dict[str, bytes]:
 
 
 def _second_core() -> bool:
-    """A forked drawing process is safe and useful: Linux-like fork, two CPUs for us, no other threads
-    (a fork copies held locks of other threads and could deadlock the child), and not a daemonic pool
-    worker (those may not have children)."""
+    """A forked drawing process is safe and useful: Linux (macOS system libraries are not fork-safe once
+    loaded), two CPUs for us, no other threads (a fork copies held locks of other threads and could
+    deadlock the child), and not a daemonic pool worker (those may not have children)."""
     import multiprocessing
     import os
+    import sys
     import threading
 
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return (cpus >= 2 and threading.active_count() == 1 and not multiprocessing.current_process().daemon
-            and "fork" in multiprocessing.get_all_start_methods())
+    if not sys.platform.startswith("linux") or not hasattr(os, "sched_getaffinity"):
+        return False
+    return (len(os.sched_getaffinity(0)) >= 2 and threading.active_count() == 1
+            and not multiprocessing.current_process().daemon)
 
 
 def render_all(res: EvalResult, loops: Sequence[dict] | None = None,

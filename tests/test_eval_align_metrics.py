@@ -246,3 +246,17 @@ def test_the_per_pair_shortcut_equals_evo_s_term_by_term_relative_error():
     assert pose_differences(rough, est).D is None
     np.testing.assert_array_equal(relative_errors(rough, est, i, j)[1],
                                   relative_errors(rough, est, i, j, PoseDifferences(None))[1])
+
+
+def test_report_figures_drawn_on_a_second_core_are_the_serial_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The forked drawing process gives the same PNG bytes as drawing every figure in this process."""
+    from vio.eval import plots
+
+    gt = _helix(300)
+    res = evaluate(gt, _noisy(gt), EvalConfig(rpe=(RpeSpec(1.0, DeltaUnit.METRES),)))
+    forked = plots.render_all(res)
+    monkeypatch.setattr(plots, "_second_core", lambda: False)
+    serial = plots.render_all(res)
+    assert list(forked) == list(serial) and len(serial) >= 6
+    assert all(forked[name] == serial[name] for name in serial)
+    assert all(png.startswith(b"\x89PNG") for png in serial.values())
