@@ -178,11 +178,10 @@ class LandmarkTable:
             else:
                 rows_new.append((row, tid))
         add, factor, xk = graph.add, self._factor, X(k)
-        capped = vc.max_landmark_span_s > 0
         for row, n in rows_old[:budget]:
             add(factor(xk, _L_BASE | n, meas_list[row]))
             added.append((n, k, meas[row]))
-            lm_t[n] = stamps[_L_BASE | n] = self._stamp(n, t_rel) if capped else t_rel
+            lm_t[n] = stamps[_L_BASE | n] = self._stamp(n, t_rel)
         budget -= min(budget, len(rows_old))
         first: dict[int, list[tuple[int, np.ndarray]]] = {}  # first keyframe -> [(landmark, uL uR v)] to triangulate
         pending = self._pending
@@ -206,7 +205,7 @@ class LandmarkTable:
                 add(factor(X(j), ln, mm.tolist()))
                 added.append((n, j, mm))
             lm_factors[n] = []
-            lm_t[n] = stamps[ln] = self._stamp(n, t_rel) if capped else t_rel
+            lm_t[n] = stamps[ln] = self._stamp(n, t_rel)
             budget -= 1
         for j0, rows in first.items():  # one triangulation per first keyframe, from its current pose
             p_W = self.triangulate_W(np.array([m0 for _, m0 in rows]), T_W_B_pred if j0 == k else kf_pose(j0))

@@ -14,7 +14,7 @@ from itertools import combinations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vio.errors import ConfigError
+from vio.configtools import require
 
 
 @dataclass(frozen=True)
@@ -39,11 +39,10 @@ class MapStartConfig:
     max_gravity_deg: float = 5.0
 
     def __post_init__(self) -> None:
-        if self.keyframes < 3:
-            raise ConfigError(f"backend.moving_init.map_start.keyframes: must be >= 3, got {self.keyframes!r}")
-        for name in ("min_span_s", "max_disagreement_m", "max_disagreement_deg", "max_gravity_deg"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"backend.moving_init.map_start.{name}: must be > 0, got {getattr(self, name)!r}")
+        s = "backend.moving_init.map_start"
+        require(s, self, ("keyframes",), lambda v: v >= 3, ">= 3")
+        require(s, self, ("min_span_s", "max_disagreement_m", "max_disagreement_deg", "max_gravity_deg"),
+                lambda v: v > 0, "> 0")
 
 
 def map_frame(T_B0_B: list[np.ndarray], T_map_B: dict[int, np.ndarray], cfg: MapStartConfig

@@ -273,22 +273,22 @@ def fig_rpe(res: EvalResult) -> Figure:
                      "Relative pose error, translation", "Relative pose error, rotation")
 
 
-_BUILDERS = ("trajectory", "error_map", "ate", "xyz", "rpy", "segments", "rpe")
+#: Every plot's figure from (result, loops, events), in report order.
+_FIGURES = {
+    "trajectory": lambda res, loops, events: fig_trajectory(res, loops),
+    "error_map": lambda res, loops, events: fig_error_map(res),
+    "ate": lambda res, loops, events: fig_ate(res, events),
+    "xyz": lambda res, loops, events: fig_xyz(res),
+    "rpy": lambda res, loops, events: fig_rpy(res),
+    "segments": lambda res, loops, events: fig_segments(res),
+    "rpe": lambda res, loops, events: fig_rpe(res),
+}
 _FORKED: tuple | None = None  # (res, loops, events) handed to a forked drawing process by memory, not pickling
 
 
 def _draw(names: Sequence[str], res: EvalResult, loops: Sequence[dict] | None,
           events: Sequence[dict] | None) -> dict[str, bytes]:
-    build = {
-        "trajectory": lambda: fig_trajectory(res, loops),
-        "error_map": lambda: fig_error_map(res),
-        "ate": lambda: fig_ate(res, events),
-        "xyz": lambda: fig_xyz(res),
-        "rpy": lambda: fig_rpy(res),
-        "segments": lambda: fig_segments(res),
-        "rpe": lambda: fig_rpe(res),
-    }
-    return {name: to_png(build[name]()) for name in names}
+    return {name: to_png(_FIGURES[name](res, loops, events)) for name in names}
 
 
 def _draw_forked(names: Sequence[str]) -> dict[str, bytes]:
@@ -319,7 +319,7 @@ def render_all(res: EvalResult, loops: Sequence[dict] | None = None,
     Drawing (Agg text and tick layout) is most of a report's time, so with a second CPU half of the
     figures are drawn in a forked process; the PNG bytes are the same either way."""
     global _FORKED
-    names = [n for n in _BUILDERS if n != "segments" or res.segments]
+    names = [n for n in _FIGURES if n != "segments" or res.segments]
     if not _second_core():
         return _draw(names, res, loops, events)
     from concurrent.futures import ProcessPoolExecutor

@@ -74,7 +74,6 @@ class StereoTracker:
         # state of the previous frame
         self._img_prev: np.ndarray | None = None  # raw left image
         self._stats_prev: tuple[float, float] | None = None  # its (mean, std) grey level
-        self._brightness_prev: float | None = None  # mean grey level of the previous left image
         self._exposure_warned_ns: int | None = None
         self._left_rect: np.ndarray | None = None  # rectified left image of the current frame, when made
         self._tracks = Tracks.empty()
@@ -162,9 +161,9 @@ class StereoTracker:
     def _check_exposure(self, t_ns: int, brightness: float) -> None:
         """Warn (with the frame time, at most once a second) when the image brightness jumps between frames:
         an exposure change, a light switched or the lens covered costs tracks, and the run should say where."""
-        prev, self._brightness_prev = self._brightness_prev, brightness
-        if prev is None:
+        if self._stats_prev is None:
             return
+        prev = self._stats_prev[0]  # the previous left image's mean grey level
         ratio = (brightness + 1.0) / (prev + 1.0)  # +1 grey level: a black frame is a jump, not a division by 0
         if max(ratio, 1.0 / ratio) <= self.cfg.exposure_jump_ratio:
             return

@@ -202,7 +202,7 @@ def test_occupancy_grid_matches_the_room_and_reads_back(fused, tmp_path: Path) -
     from vio.dense.occupancy import classify, project_band, read_map_server, write_map_server
 
     o3, origin, shape, tsdf, weight, hits = fused
-    g3 = classify(tsdf, weight, hits, origin, VOXEL, 4 * VOXEL, 1.0, 1)
+    g3 = classify(tsdf, weight, hits, origin, VOXEL, 1.0, 1)
     g2 = project_band(g3, 0.0, 0.2, 1.8)
     ix = lambda x: int(round(x / VOXEL)) - origin[0]  # noqa: E731
     iy = lambda y: int(round(y / VOXEL)) - origin[1]  # noqa: E731
@@ -232,11 +232,11 @@ def test_occupied_voxels_hold_the_surface_even_where_the_tsdf_overstates_the_dis
     hits = np.zeros(shape, np.int32)
     k_top = int(round(z_top / VOXEL))  # layer 18, centre 0.90 m, 1 cm below the surface
     assert np.abs(tsdf[0, 0, k_top]) * trunc > 0.5 * VOXEL  # the old |sdf| test would find no surface voxel
-    lab = classify(tsdf, weight, hits, np.zeros(3, np.int64), VOXEL, trunc, 3.0, 2).labels
+    lab = classify(tsdf, weight, hits, np.zeros(3, np.int64), VOXEL, 3.0, 2).labels
     assert (lab[:, :, k_top] == OCCUPIED).all()
     assert (lab[:, :, k_top + 1:] == FREE).all() and (lab[:, :, :k_top] == UNKNOWN).all()
     # weights below occupied_min_weight: no surface, nothing in front counts as seen
-    lab_low = classify(tsdf, np.full(shape, 2.0, np.float32), hits, np.zeros(3, np.int64), VOXEL, trunc, 3.0, 2).labels
+    lab_low = classify(tsdf, np.full(shape, 2.0, np.float32), hits, np.zeros(3, np.int64), VOXEL, 3.0, 2).labels
     assert (lab_low == UNKNOWN).all()
 
 
@@ -251,7 +251,7 @@ def test_the_body_path_clears_its_footprint() -> None:
     assert not mask[at(0.5, 0.35, 1.0)] and not mask[at(1.35, 0.0, 1.0)] and not mask[at(0.5, 0.0, 0.65)]
     tsdf = np.ones(shape, np.float32)
     tsdf[:, :, int(round(1.0 / VOXEL)) - origin[2]:] = -1.0  # a (wrong) surface at the flight height
-    lab = classify(tsdf, np.full(shape, 3.0, np.float32), np.zeros(shape, np.int32), origin, VOXEL, 0.2, 3.0, 2,
+    lab = classify(tsdf, np.full(shape, 3.0, np.float32), np.zeros(shape, np.int32), origin, VOXEL, 3.0, 2,
                    footprint=mask).labels
     assert (lab[mask] == FREE).all() and (lab[~mask] == OCCUPIED).any()  # the surface stays outside the path
     assert not footprint_mask(path, origin, shape, VOXEL, 0.0).any()

@@ -68,16 +68,28 @@ def sessions(pair: MapPair, shared: Path | None = None) -> tuple[Path, Path]:
     return session(s, 0, SCENE), session(s, 1, SCENE)
 
 
-def ate(dataset: Path, run_dir: Path, alignment: Any = None, file: str = "trajectory.txt") -> float:
-    """ATE RMSE [m] of ``run_dir/file`` after SE(3) alignment (fitted, or ``alignment`` as-is)."""
-    from vio.datasets.euroc import open_euroc
-    from vio.datasets.trajectory_io import read_tum
+def _ate_config():
     from vio.eval.config import Alignment, EvalConfig
+
+    return EvalConfig(align=Alignment.SE3, rpe=(), segments_m=())
+
+
+def ate(gt: Any, run_dir: Path, alignment: Any = None, file: str = "trajectory.txt") -> float:
+    """ATE RMSE [m] of ``run_dir/file`` against the ground truth ``gt`` (a Trajectory) after SE(3) alignment
+    (fitted, or ``alignment`` as-is)."""
+    from vio.datasets.trajectory_io import read_tum
     from vio.eval.evaluate import evaluate
 
-    res = evaluate(open_euroc(dataset).ground_truth, read_tum(run_dir / file),
-                   EvalConfig(align=Alignment.SE3, rpe=(), segments_m=()), alignment=alignment)
+    res = evaluate(gt, read_tum(run_dir / file), _ate_config(), alignment=alignment)
     return float(res.ate_stats()["rmse"])
+
+
+def a_alignment(a_gt: Any, a_run: Path) -> Any:
+    """The SE(3) alignment of the mapping run ``a_run`` to its ground truth ``a_gt`` (what ``--align-from`` uses)."""
+    from vio.datasets.trajectory_io import read_tum
+    from vio.eval.evaluate import alignment_of
+
+    return alignment_of(a_gt, read_tum(a_run / "trajectory.txt"), _ate_config())
 
 
 def run_pair(pair: MapPair, out: Path, shared: Path | None = None, config: Path | None = None) -> dict[str, Any]:
@@ -85,10 +97,7 @@ def run_pair(pair: MapPair, out: Path, shared: Path | None = None, config: Path 
 
     A failed run gives ``{"name", "failed": its last stderr line}``.
     """
-    from vio.datasets.euroc import open_euroc
-    from vio.datasets.trajectory_io import read_tum
-    from vio.eval.config import Alignment, EvalConfig
-    from vio.eval.evaluate import alignment_of
+    from vio.datasets.groundtruth import read_ground_truth
 
     a_ds, b_ds = sessions(pair, shared)
     a_run, b_run, b_alone = out / "A", out / "B_in_A", out / "B_alone"
@@ -96,18 +105,18 @@ def run_pair(pair: MapPair, out: Path, shared: Path | None = None, config: Path 
         proc = vio_run(ds, run_dir, *extra, config=config, label=PAIR_LABEL)
         if proc.returncode != 0:
             return {"name": pair.name, "failed": last_stderr_line(proc)}
-    al = alignment_of(open_euroc(a_ds).ground_truth, read_tum(a_run / "trajectory.txt"),
-                      EvalConfig(align=Alignment.SE3, rpe=(), segments_m=()))
+    a_gt, b_gt = read_ground_truth(a_ds), read_ground_truth(b_ds)
+    al = a_alignment(a_gt, a_run)
     st = json.loads((b_run / "stats.json").read_text())
     m = st.get("map") or {}
     reuse = (st.get("loop") or {}).get("reuse") or {}
     return {
         "name": pair.name, "semi_real": pair.semi_real, "seconds": pair.seconds, "A": str(a_ds), "B": str(b_ds),
-        "ate_A_m": ate(a_ds, a_run),
-        "ate_B_alone_m": ate(b_ds, b_alone),
-        "ate_B_in_A_with_A_alignment_m": ate(b_ds, b_run, al),
-        "ate_B_in_A_own_fit_m": ate(b_ds, b_run),
-        "ate_B_odometry_with_A_alignment_m": ate(b_ds, b_run, al, "trajectory_odom.txt"),
+        "ate_A_m": ate(a_gt, a_run),
+        "ate_B_alone_m": ate(b_gt, b_alone),
+        "ate_B_in_A_with_A_alignment_m": ate(b_gt, b_run, al),
+        "ate_B_in_A_own_fit_m": ate(b_gt, b_run),
+        "ate_B_odometry_with_A_alignment_m": ate(b_gt, b_run, al, "trajectory_odom.txt"),
         "B_relocalised": m.get("relocalised"),
         "B_relocalisation": m.get("relocalisation"),
         "B_start_in_map": m.get("start_in_map"),
@@ -123,10 +132,7 @@ def run_later_start(pair: MapPair, out: Path, start_s: float, seconds: float, sh
                     config: Path | None = None) -> dict[str, Any]:
     """B from ``start_s`` [s] for ``seconds`` (another moving start in the same room) in the map of ``out/A``
     (made by :func:`run_pair`) and alone, into ``out/B_from_S{,_alone}``; one row (JSON-able)."""
-    from vio.datasets.euroc import open_euroc
-    from vio.datasets.trajectory_io import read_tum
-    from vio.eval.config import Alignment, EvalConfig
-    from vio.eval.evaluate import alignment_of
+    from vio.datasets.groundtruth import read_ground_truth
 
     a_ds, b_ds = sessions(pair, shared)
     a_run, span = out / "A", ("--start", f"{start_s:g}", "--seconds", f"{seconds:g}")
@@ -135,12 +141,11 @@ def run_later_start(pair: MapPair, out: Path, start_s: float, seconds: float, sh
         proc = vio_run(b_ds, run_dir, *span, *extra, config=config, label=PAIR_LABEL)
         if proc.returncode != 0:
             return {"start_s": start_s, "failed": last_stderr_line(proc)}
-    al = alignment_of(open_euroc(a_ds).ground_truth, read_tum(a_run / "trajectory.txt"),
-                      EvalConfig(align=Alignment.SE3, rpe=(), segments_m=()))
+    al, b_gt = a_alignment(read_ground_truth(a_ds), a_run), read_ground_truth(b_ds)
     m = json.loads((b_run / "stats.json").read_text()).get("map") or {}
     rel = m.get("relocalisation") or {}
-    return {"start_s": start_s, "seconds": seconds, "ate_B_in_A_with_A_alignment_m": ate(b_ds, b_run, al),
-            "ate_B_alone_m": ate(b_ds, b_alone), "relocalised_after_start_s": rel.get("after_start_s"),
+    return {"start_s": start_s, "seconds": seconds, "ate_B_in_A_with_A_alignment_m": ate(b_gt, b_run, al),
+            "ate_B_alone_m": ate(b_gt, b_alone), "relocalised_after_start_s": rel.get("after_start_s"),
             "relocalised_how": rel.get("how"), "start_in_map": m.get("start_in_map")}
 
 

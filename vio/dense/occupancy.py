@@ -75,10 +75,11 @@ class OccupancyGrid2D:
 
 
 def classify(tsdf: np.ndarray, weight: np.ndarray, hits: np.ndarray, origin_index: np.ndarray, voxel_m: float,
-             trunc_m: float, occupied_min_weight: float, free_min_hits: int,
+             occupied_min_weight: float, free_min_hits: int,
              footprint: np.ndarray | None = None) -> OccupancyGrid3D:
-    """3-D labels of a dense volume: tsdf (normalised by ``trunc_m``), weight (nx, ny, nz) float32, hits
-    (nx, ny, nz) int32 ray counts; ``footprint`` (nx, ny, nz) bool: voxels known free (the body's path)."""
+    """3-D labels of a dense volume: tsdf (normalised; only its signs and zero crossings count), weight
+    (nx, ny, nz) float32, hits (nx, ny, nz) int32 ray counts; ``footprint`` (nx, ny, nz) bool: voxels known
+    free (the body's path)."""
     observed = weight >= occupied_min_weight
     occupied = np.zeros(tsdf.shape, bool)
     for axis in range(3):
